@@ -29,11 +29,22 @@ then):
   no state to answer);
 * period error p99 / max: |interval between ticks - 1/rate|, ms;
 * CPU per process, % of one core, from /proc/<pid>/stat utime + stime over the window (the
-  composed process holds all four nodes).
+  composed process holds all four nodes);
+* misses without a machine stall: a stall probe (``_stall_probe.py``, a bare sleep loop of
+  0.5 ms at SCHED_FIFO 95, above the graph) runs next to every graph and records every
+  interval in which the machine ran nothing of it for 0.2 ms or more; the plant logs the
+  window of every missed step (``miss_log_path``: state published -> the tick that found it
+  unanswered, or the lost tick). A miss whose window overlaps no probe stall is one that the
+  graph itself caused (its latency, or the processes competing for the two CPUs). "machine
+  stalled %" is the probe's stalled time over the window. The probe sees a stall only where
+  it covers one of its wake-ups, so a short stall may go unseen: the figure is an upper bound
+  of the graph's own share.
 
 First, the machine floor (``--floor-s``, default 10 s per rate and RT setting; ``--floor-only``
-for just that): a bare Python loop sleeping one period, no ROS, with and without SCHED_FIFO;
-"lost" counts the whole periods by which its wake-ups came late. On a virtual machine whose virtual CPUs
+for just that): the stall probe alone sleeping one period, no ROS, with and without
+SCHED_FIFO; "lost" counts the whole periods by which its wake-ups came late, and the line says
+which share of the stalls over 5 ms begin in the same 10 ms of every 100 ms of CLOCK_MONOTONIC
+(10 % if they came at random). On a virtual machine whose virtual CPUs
 the host deschedules, this loop loses periods too; no graph can miss fewer steps than the
 periods the machine itself loses at that rate.
 
@@ -45,6 +56,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 import time
@@ -104,43 +116,114 @@ class DiagnosticsWatcher:
         self._rclpy.try_shutdown(context=self.ctx)
 
 
-FLOOR_CODE = r"""
-import os, sys, time
-prio, secs, period = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
-if prio:
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-else:
-    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-t_end = time.perf_counter() + secs
-prev = time.perf_counter()
-n = lost = stalls = 0
-worst = 0.0
-while True:
-    time.sleep(period)
-    now = time.perf_counter()
-    over = now - prev - period
-    n += 1
-    lost += int(over / period)
-    if over > 0.005:
-        stalls += 1
-    worst = max(worst, over)
-    prev = now
-    if now > t_end:
-        break
-print(n, lost, stalls, worst)
-"""
+PROBE = Path(__file__).resolve().parent / "_stall_probe.py"
+#: The stall probe next to every run: SCHED_FIFO above the graph and this script, so only the
+#: machine (kernel, interrupts, the host) can delay it; 0.5 ms sleeps (about 8 % of a core).
+PROBE_PRIORITY = 95
+PROBE_PERIOD_S = 0.0005
 
 
-def machine_floor(rt: int, secs: float, period: float = 0.001) -> dict:
-    """A bare Python loop sleeping ``period`` (no ROS): how many periods the machine itself
-    loses (wake-ups later than a whole period), the stalls over 5 ms, and the worst one."""
+def probe_argv(period: float, priority: int, secs: float, out: Path, cpu: int) -> list[str]:
+    return [sys.executable, str(PROBE), "--period", str(period), "--priority", str(priority),
+            "--seconds", str(secs), "--cpu", str(cpu), "--out", str(out)]
+
+
+def cpus() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
+
+
+def merge(intervals: list[list[float]]) -> list[list[float]]:
+    """The union of intervals [from_s, to_s], sorted and disjoint."""
+    out: list[list[float]] = []
+    for a, b in sorted(intervals):
+        if out and a <= out[-1][1]:
+            out[-1][1] = max(out[-1][1], b)
+        else:
+            out.append([a, b])
+    return out
+
+
+def length(intervals: list[list[float]]) -> float:
+    return sum(b - a for a, b in intervals)
+
+
+def intersect(x: list[list[float]], y: list[list[float]]) -> list[list[float]]:
+    """The intersection of two sorted, disjoint interval lists (sorted, disjoint)."""
+    i = j = 0
+    out: list[list[float]] = []
+    while i < len(x) and j < len(y):
+        lo, hi = max(x[i][0], y[j][0]), min(x[i][1], y[j][1])
+        if hi > lo:
+            out.append([lo, hi])
+        if x[i][1] < y[j][1]:
+            i += 1
+        else:
+            j += 1
+    return out
+
+
+def phase_lock(stalls: list[list[float]], min_s: float = 0.005, cycle_s: float = 0.1,
+               window_s: float = 0.01) -> tuple[int, float]:
+    """(n, share): the stalls longer than ``min_s`` and the share of them that begin within
+    the busiest ``window_s`` of a ``cycle_s`` cycle of CLOCK_MONOTONIC (window_s / cycle_s =
+    10 % if they come at random; near 100 % if something periodic causes them)."""
+    import numpy as np
+    starts = np.array([a for a, b in stalls if b - a > min_s])
+    if starts.size == 0:
+        return 0, 0.0
+    ph = np.sort(np.mod(starts, cycle_s))
+    ext = np.concatenate([ph, ph + cycle_s])       # circular window
+    counts = np.searchsorted(ext, ph + window_s, side="right") - np.arange(ph.size)
+    return int(starts.size), float(counts.max() / starts.size)
+
+
+def machine_floor(rt: int, secs: float, period: float, tmpdir: Path) -> dict:
+    """The probe alone (no ROS, nothing else of ours running), one pinned to each CPU at once:
+    the periods the machine itself loses (wake-ups later than a whole period; the probe on
+    the first CPU), the stalls over 5 ms, the worst one, how regular the stalls are in time
+    (``phase_lock``), and which share of the stalled time hit every CPU at once."""
     import subprocess
-    out = subprocess.run([sys.executable, "-c", FLOOR_CODE, str(rt), str(secs), str(period)],
-                         capture_output=True, text=True, timeout=secs + 30).stdout.split()
-    n, lost, stalls, worst = int(out[0]), int(out[1]), int(out[2]), float(out[3])
-    return {"rt_priority": rt, "wakeups": n, "lost_periods": lost,
-            "lost_pct": 100.0 * lost / max(1, n + lost), "stalls_over_5ms": stalls,
-            "stalls_per_s": stalls / secs, "worst_ms": worst * 1e3}
+    outs = [tmpdir / f"floor_{rt}_{1 / period:g}_cpu{c}.json" for c in cpus()]
+    procs = [subprocess.Popen(probe_argv(period, rt, secs, out, c))
+             for c, out in zip(cpus(), outs)]
+    for p in procs:
+        if p.wait(timeout=secs + 30) != 0:
+            raise RuntimeError(f"stall probe exited with {p.returncode}")
+    ds = [json.loads(out.read_text()) for out in outs]
+    d = ds[0]
+    n_big, share = phase_lock(d["stalls"])
+    sets = [merge(x["stalls"]) for x in ds]
+    union = merge([iv for st in sets for iv in st])
+    common = sets[0]
+    for st in sets[1:]:
+        common = intersect(common, st)
+    n, lost = d["wakeups"], d["lost_periods"]
+    return {"rt_priority": d["priority"], "wakeups": n, "lost_periods": lost,
+            "lost_pct": 100.0 * lost / max(1, n + lost),
+            "stalled_pct": 100.0 * length(sets[0]) / secs,
+            "all_cpus_share": length(common) / length(union) if union else 0.0,
+            "stalls_over_5ms": d["stalls_over_5ms"], "stalls_per_s": d["stalls_over_5ms"] / secs,
+            "worst_ms": d["worst_s"] * 1e3, "phase_locked_share": share,
+            "phase_locked_n": n_big}
+
+
+def attribute_misses(misses: "np.ndarray", stalls: list[list[float]]) -> int:
+    """How many miss windows (rows [from_s, to_s, kind] of the plant's miss log) overlap a
+    stall of the probe ([from_s, to_s], sorted, disjoint): the misses the machine explains."""
+    import numpy as np
+    if misses.size == 0 or not stalls:
+        return 0
+    st = np.asarray(stalls)
+    i = np.searchsorted(st[:, 0], misses[:, 1], side="left") - 1  # last stall starting before
+    ok = i >= 0
+    return int(np.count_nonzero(ok & (st[np.maximum(i, 0), 1] > misses[:, 0])))
+
+
+def read_miss_log(path: Path) -> "np.ndarray":
+    """The plant's miss log (leg_plant ``miss_log_path``) as an (n, 3) array."""
+    import numpy as np
+    rows = [ln for ln in path.read_text().splitlines() if ln and ln[0] not in "#f"]
+    return np.array([[float(x) for x in ln.split(",")] for ln in rows]).reshape(-1, 3)
 
 
 STAGGER_S = 3.0
@@ -174,13 +257,19 @@ def start_graph(group: bl.ProcGroup, mode: str, params: Path, rt: int, executor:
 
 def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duration: float,
              domain: int, executor: str, tmpdir: Path) -> dict:
-    params = bl.params_for_rate(rate, tmpdir)
+    tag = f"{mode}_{rate:g}_{rt}"
+    miss_log = tmpdir / f"misses_{tag}.csv"
+    probe_out = tmpdir / f"probe_{tag}.json"
+    params = bl.params_for_rate(rate, tmpdir, {"leg_plant": {"miss_log_path": str(miss_log)}})
     env = bl.ros_env(domain, "LOCALHOST")
     group = bl.ProcGroup()
     watch.clear()
     plant_key = "leg_plant: plant"
     load0 = __import__("os").getloadavg()[0]
     try:
+        probes = [group.start(f"stall_probe_cpu{c}", probe_argv(
+            PROBE_PERIOD_S, PROBE_PRIORITY, 0.0, probe_out.with_suffix(f".cpu{c}.json"), c), env)
+            for c in cpus()]
         procs = start_graph(group, mode, params, rt, executor, env)
         t_wait = time.monotonic()
         while True:  # until the plant's run statistics have started
@@ -217,11 +306,27 @@ def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duratio
             c = watch.get(f"gpc_{j}: gpc {j}")
             ctl[j] = c[1] if c else {}
         drives = [watch.get(f"leg_plant: {j} drive") for j in ("hip", "knee")]
+        probe_ticks = [bl.cpu_ticks(p.pid) for p in probes]
     finally:
         group.stop()
     cpu = {n: bl.percent_of_core(ticks1[n] - ticks0[n], t1 - t0) for n in procs}
     f = float
+    # The log's first run_step_misses rows are the misses of the reported statistics (one row
+    # per counted miss, in order); the rest came after that report.
+    misses = read_miss_log(miss_log)[:int(values["run_step_misses"])]
+    prs = [json.loads(probe_out.with_suffix(f".cpu{c}.json").read_text()) for c in cpus()]
+    # A stall of any CPU counts: the graph's threads move between CPUs (most stalls hit
+    # every CPU at once, see the machine floor's all_cpus_share).
+    stalls = merge([iv for pr in prs for iv in pr["stalls"]])
+    in_window = [[max(a, t0), min(b, t1)] for a, b in stalls if b > t0 and a < t1]
+    explained = attribute_misses(misses, stalls)
     return {
+        "logged_misses": int(misses.shape[0]), "machine_explained_misses": explained,
+        "probe_priority": min(pr["priority"] for pr in prs),
+        "probe_error": " ".join(pr.get("error", "") for pr in prs).strip(),
+        "machine_stalled_pct": 100.0 * length(in_window) / (t1 - t0),
+        "probe_cpu_pct": [bl.percent_of_core(t, pr["end_s"] - pr["start_s"])
+                          for t, pr in zip(probe_ticks, prs)],
         "mode": mode, "rate_hz": rate, "rt_priority": rt, "executor": executor,
         "duration_s": f(values["run_steps"]) / rate, "steps": int(values["run_steps"]),
         "step_misses": int(values["run_step_misses"]),
@@ -243,6 +348,18 @@ def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duratio
     }
 
 
+def fmt_floor(f: dict) -> str:
+    line = (f"# machine floor {f.get('rate_hz', 1000):g} Hz (bare Python sleep loop, no ROS, RT "
+            f"{f['rt_priority'] or 'no'}): {f['lost_pct']:.2f} % of periods lost, "
+            f"{f['stalls_per_s']:.1f} stalls > 5 ms per s, worst {f['worst_ms']:.1f} ms")
+    if "phase_locked_share" in f:
+        line += (f"; stalled {f['stalled_pct']:.1f} % of the time, "
+                 f"{100 * f['all_cpus_share']:.0f} % of it on every CPU at once; "
+                 f"{100 * f['phase_locked_share']:.0f} % of the {f['phase_locked_n']} stalls "
+                 "> 5 ms begin in the same 10 ms of every 100 ms")
+    return line
+
+
 def _ms(x: float, rate: float) -> str:
     # beyond every bin: some steps were answered more than a period after their deadline
     return f"> {2000.0 / rate:g}" if x == float("inf") else f"{x:.3f}"
@@ -258,16 +375,26 @@ def fmt_row(r: dict) -> str:
     return (f"| {r['mode']} | {r['rate_hz']:g} | {rt} | {r['duration_s']:.0f} | "
             f"{r['miss_pct']:.3f} ({r['step_misses']}) | "
             f"{100.0 * (r['step_misses'] - r['overruns']) / max(1, r['steps']):.3f} | "
+            f"{_unexplained(r)} | {r.get('machine_stalled_pct', float('nan')):.1f} | "
             f"{_ms(r['latency_p50_ms'], r['rate_hz'])} / {_ms(r['latency_p99_ms'], r['rate_hz'])} / "
             f"{r['latency_max_ms']:.2f} | "
             f"{r['period_error_p99_ms']:.3f} / {r['period_error_max_ms']:.2f} | {cpu_s} | "
             f"{r['load_avg_before']:.2f} |")
 
 
+def _unexplained(r: dict) -> str:
+    """Misses with no machine stall in their window, % of steps (and count)."""
+    if "logged_misses" not in r:
+        return "-"
+    n = r["logged_misses"] - r["machine_explained_misses"]
+    return f"{100.0 * n / max(1, r['steps']):.3f} ({n})"
+
+
 HEADER = ("| setup | rate Hz | RT prio | s | misses % (steps) | misses at punctual ticks % | "
+          "misses without a machine stall % (steps) | machine stalled % | "
           "latency p50 / p99 / max ms | period error p99 / max ms | "
           "CPU % of a core (plant / ref / hip / knee) | load |\n"
-          "|---|---:|---|---:|---:|---:|---|---|---|---:|")
+          "|---|---:|---|---:|---:|---:|---:|---:|---|---|---|---:|")
 
 
 def main() -> int:
@@ -290,9 +417,7 @@ def main() -> int:
         data = json.loads(args.from_json.read_text())
         print(f"# {data['machine']}")
         for f in data["floors"]:
-            print(f"# machine floor {f.get('rate_hz', 1000):g} Hz, RT {f['rt_priority'] or 'no'}: "
-                  f"{f['lost_pct']:.2f} % of periods lost, {f['stalls_per_s']:.1f} stalls > 5 ms "
-                  f"per s, worst {f['worst_ms']:.1f} ms")
+            print(fmt_floor(f))
         print(HEADER)
         for r in data["runs"]:
             print(fmt_row(r))
@@ -311,13 +436,10 @@ def main() -> int:
     if args.floor_s > 0:
         for rate in rates:
             for rt in rts:
-                f = machine_floor(rt, args.floor_s, 1.0 / rate)
+                f = machine_floor(rt, args.floor_s, 1.0 / rate, tmpdir)
                 f["rate_hz"] = rate
                 floors.append(f)
-                print(f"# machine floor {rate:g} Hz (bare Python sleep loop, no ROS, RT "
-                      f"{rt or 'no'}): {f['lost_pct']:.2f} % of periods lost, "
-                      f"{f['stalls_per_s']:.1f} stalls > 5 ms per s, worst {f['worst_ms']:.1f} ms",
-                      flush=True)
+                print(fmt_floor(f), flush=True)
     if args.floor_only:
         return 0
     watch = DiagnosticsWatcher(args.domain)
@@ -345,7 +467,9 @@ def main() -> int:
     print("# extra: " + "; ".join(
         f"{r['mode']} {r['rate_hz']:g} Hz rt {r['rt_priority']}: watchdog trips "
         f"{r['watchdog_trips']}, unanswered {r['unanswered']}, overruns {r['overruns']}, "
-        f"GPC mean step us {r['controller_mean_step_us']}" for r in results))
+        f"GPC mean step us {r['controller_mean_step_us']}, stall probe FIFO "
+        f"{r['probe_priority']} at {r['probe_cpu_pct']} % of a core each {r['probe_error']}"
+        for r in results))
     return 0
 
 

@@ -754,6 +754,289 @@ class RawClockWriter:
         return self.data
 
 
+# Serialized trajectory_msgs/JointTrajectory (the reference, ~10 messages/s). As rclpy
+# objects a 33-point reference costs ~140 us to publish and ~350 us per subscriber to
+# deserialize and read; in one process (``composed``) at 1 kHz that blocked the executor for
+# about a millisecond every 100 ms, a missed step each time. Layout after the header
+# (int32 sec, uint32 nanosec, string frame_id): sequence<string> joint_names; uint32 point
+# count; per point sequence<double> positions, velocities, accelerations, effort (align 4,
+# uint32 count, [align 8, doubles]), then time_from_start (int32 sec, uint32 nanosec). With
+# positions and velocities of 2 joints, a point that starts 8-aligned is 64 bytes and the next
+# starts 8-aligned again; one that starts at 4 mod 8 is 60 bytes. So every point after the
+# first has one layout at a constant stride when all have the same counts, and numpy reads
+# them (and the first, by its own offsets) with strided views.
+class _Duration:
+    __slots__ = ("sec", "nanosec")
+
+    def __init__(self, sec: int, nanosec: int) -> None:
+        self.sec = sec
+        self.nanosec = nanosec
+
+
+class _RawPoint:
+    __slots__ = ("positions", "velocities", "accelerations", "effort", "time_from_start")
+
+    def __init__(self, arrays: list[tuple[float, ...]], tfs: _Duration) -> None:
+        self.positions, self.velocities, self.accelerations, self.effort = arrays
+        self.time_from_start = tfs
+
+
+class RawJointTrajectory:
+    """A decoded serialized JointTrajectory with the message's attribute names."""
+
+    __slots__ = ("header", "joint_names", "points")
+
+    def __init__(self, header: _Header, joint_names: list[str], points: list[_RawPoint]) -> None:
+        self.header = header
+        self.joint_names = joint_names
+        self.points = points
+
+
+def _read_string(buf: bytes, off: int, what: str) -> tuple[str, int]:
+    off = _pad(off, 4)
+    (length,) = struct.unpack_from("<I", buf, off)
+    off += 4
+    if length > len(buf) - off:
+        raise MessageError(f"JointTrajectory: {what} runs past the end of the data")
+    return bytes(buf[off:off + max(length - 1, 0)]).decode("utf-8"), off + length
+
+
+def _trajectory_head(buf: bytes) -> tuple[_Header, list[str], int, int]:
+    """Header, joint names, point count and the offset of the first point."""
+    if len(buf) < 4 or buf[0] != 0 or buf[1] != 1:
+        raise MessageError(f"JointTrajectory: serialized data starts {bytes(buf[:4]).hex()}, "
+                           "expected CDR little endian (00 01 ...)")
+    sec, nanosec = struct.unpack_from("<iI", buf, 4)
+    frame_id, off = _read_string(buf, 12, "frame_id")
+    off = _pad(off, 4)
+    (count,) = struct.unpack_from("<I", buf, off)
+    off += 4
+    if count > _MAX_SEQUENCE:
+        raise MessageError(f"JointTrajectory.joint_names has {count} entries, too many")
+    names = []
+    for _ in range(count):
+        name, off = _read_string(buf, off, "a joint name")
+        names.append(name)
+    off = _pad(off, 4)
+    (n_points,) = struct.unpack_from("<I", buf, off)
+    if n_points > _MAX_SEQUENCE:
+        raise MessageError(f"JointTrajectory.points has {n_points} entries, too many")
+    return _Header(_Stamp(sec, nanosec), frame_id), names, n_points, off + 4
+
+
+def _trajectory_point(buf: bytes, off: int) -> tuple[list[tuple[float, ...]], _Duration, int,
+                                                     list[int]]:
+    """One point at ``off``: its four arrays, time_from_start, the end offset and the offsets
+    of [positions count, positions data, velocities count, velocities data, ..., time]."""
+    arrays = []
+    where = []
+    for _ in range(4):
+        off = _pad(off, 4)
+        (count,) = struct.unpack_from("<I", buf, off)
+        where.append(off)
+        off += 4
+        if count > _MAX_SEQUENCE:
+            raise MessageError(f"JointTrajectory: a point array has {count} entries, too many")
+        if count:
+            off = _pad(off, 8)
+        where.append(off)
+        arrays.append(struct.unpack_from(f"<{count}d", buf, off) if count else ())
+        off += 8 * count
+    off = _pad(off, 4)
+    where.append(off)
+    sec, nanosec = struct.unpack_from("<iI", buf, off)
+    return arrays, _Duration(sec, nanosec), off + 8, where
+
+
+def decode_trajectory(buf: bytes) -> RawJointTrajectory:
+    """Parse a serialized trajectory_msgs/JointTrajectory; MessageError when malformed."""
+    try:
+        header, names, n_points, off = _trajectory_head(buf)
+        points = []
+        for _ in range(n_points):
+            arrays, tfs, off, _ = _trajectory_point(buf, off)
+            points.append(_RawPoint(arrays, tfs))
+    except struct.error:
+        raise MessageError(f"JointTrajectory: serialized data truncated ({len(buf)} bytes)") \
+            from None
+    except UnicodeDecodeError as exc:
+        raise MessageError(f"JointTrajectory: a string is not UTF-8 ({exc})") from None
+    return RawJointTrajectory(header, names, points)
+
+
+def _strided(buf: bytes, dtype: str, first: int, n: int, stride: int, width: int
+             ) -> np.ndarray:
+    """(n, width) view of items at ``first + k * stride`` (+ 0 .. width-1 items)."""
+    item = np.dtype(dtype).itemsize
+    return np.ndarray((n, width), dtype=dtype, buffer=buf, offset=first,
+                      strides=(stride, item))
+
+
+def read_trajectory_raw(buf: bytes, joints: Sequence[str]) -> ReferenceSegment:
+    """read_trajectory for a serialized message (same rules, same error texts).
+
+    Fast path: every point has the first point's layout (the case of every message
+    gait_reference writes) and all values are valid -> strided numpy views. Anything else
+    goes through the full decode and ``read_trajectory``, which accepts or refuses it exactly
+    as for a message object.
+    """
+    try:
+        seg = _read_uniform(buf, joints)
+    except (struct.error, UnicodeDecodeError, MessageError, ValueError):
+        seg = None
+    if seg is not None:
+        return seg
+    return read_trajectory(decode_trajectory(buf), joints)  # type: ignore[arg-type]
+
+
+def _views(buf: bytes, n: int, off: int, nn: int, counts: tuple[int, ...] | None = None
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(positions (n, nn), velocities (n, nn), time_from_start (n, 2) int32 [sec, nanosec])
+    as views on ``buf`` for points that all have one layout from the second on, starting at
+    ``off``; None when they do not (or the counts differ from ``counts``, default
+    (nn, nn, 0, 0))."""
+    expect = np.array(counts if counts is not None else (nn, nn, 0, 0), dtype=np.uint32)
+    first, _, off1, w0 = _trajectory_point(buf, off)
+    if [len(a) for a in first] != list(expect):
+        return None
+    _, _, end1, w1 = _trajectory_point(buf, off1)
+    stride = end1 - off1
+    # Trailing bytes after the last point are ignored, as every CDR reader does (rclpy's
+    # serialize_message leaves some).
+    if stride % 8 or off1 + (n - 1) * stride > len(buf):
+        return None
+    m = n - 1
+    cnt = np.concatenate([_strided(buf, "<u4", w1[k], m, stride, 1) for k in (0, 2, 4, 6)],
+                         axis=1)
+    if np.any(cnt != expect):
+        return None
+
+    def both(i: int, dtype: str, width: int) -> np.ndarray:
+        head = _strided(buf, dtype, w0[i], 1, 8, width)
+        return np.concatenate([head, _strided(buf, dtype, w1[i], m, stride, width)])
+
+    return both(1, "<f8", nn), both(3, "<f8", nn), both(8, "<i4", 2)
+
+
+def _read_uniform(buf: bytes, joints: Sequence[str]) -> ReferenceSegment | None:
+    header, names, n, off = _trajectory_head(buf)
+    if n < 2 or len(set(names)) != len(names) or any(j not in names for j in joints):
+        return None
+    views = _views(buf, n, off, len(names))
+    if views is None:
+        return None
+    all_pos, all_vel, tfs32 = views
+    tfs = tfs32.astype(np.int64)
+    stamp = header.stamp
+    # nanosec is uint32, read here as int32: negative means >= 2^31, invalid anyway.
+    if stamp.sec < 0 or stamp.nanosec >= NS_PER_S or np.any(tfs[:, 1] < 0) or \
+            np.any(tfs[:, 1] >= NS_PER_S):
+        return None
+    if not (np.isfinite(all_pos).all() and np.isfinite(all_vel).all()):
+        return None
+    index = [names.index(j) for j in joints]
+    stamp_ns = stamp.sec * NS_PER_S + stamp.nanosec
+    times = stamp_ns + tfs[:, 0] * NS_PER_S + tfs[:, 1]
+    if np.any(np.diff(times) <= 0):
+        return None
+    return ReferenceSegment(stamp_ns, times, all_pos[:, index], all_vel[:, index])
+
+
+def encode_trajectory(stamp_ns: int, joint_names: Sequence[str],
+                      time_from_start_ns: Sequence[int], positions: np.ndarray,
+                      velocities: np.ndarray, frame_id: str = "") -> bytearray:
+    """Serialize a JointTrajectory with positions and velocities ((n, nj) arrays) per point,
+    empty accelerations and effort (zeroed padding, exact length)."""
+    out = bytearray(CDR_LE_HEADER)
+
+    def pad(align: int) -> None:
+        out.extend(bytes(_pad(len(out), align) - len(out)))
+
+    def string(text: str) -> None:
+        data = text.encode("utf-8") + b"\x00"
+        pad(4)
+        out.extend(struct.pack("<I", len(data)))
+        out.extend(data)
+
+    t = ns_to_time(stamp_ns)
+    out.extend(struct.pack("<iI", t.sec, t.nanosec))
+    string(frame_id)
+    pad(4)
+    out.extend(struct.pack("<I", len(joint_names)))
+    for name in joint_names:
+        string(str(name))
+    pos = np.asarray(positions, dtype=np.float64)
+    vel = np.asarray(velocities, dtype=np.float64)
+    pad(4)
+    out.extend(struct.pack("<I", len(time_from_start_ns)))
+    for k, tfs in enumerate(time_from_start_ns):
+        for row in (pos[k], vel[k], (), ()):
+            pad(4)
+            out.extend(struct.pack("<I", len(row)))
+            if len(row):
+                pad(8)
+                out.extend(struct.pack(f"<{len(row)}d", *row))
+        d = ns_to_duration(tfs)
+        pad(4)
+        out.extend(struct.pack("<iI", d.sec, d.nanosec))
+    return out
+
+
+class RawTrajectoryWriter:
+    """A preallocated serialized JointTrajectory with a fixed number of points, refilled in
+    place (the serialized counterpart of TrajectoryWriter, same arguments to ``fill``)."""
+
+    def __init__(self, joints: Sequence[str], n_points: int, frame_id: str = "") -> None:
+        if n_points < 2:
+            raise MessageError(f"n_points = {n_points} must be >= 2 for interpolation")
+        self.joints = tuple(str(j) for j in joints)
+        nj = len(self.joints)
+        self.n_points = n_points
+        self.buf = encode_trajectory(0, self.joints, [0] * n_points, np.zeros((n_points, nj)),
+                                     np.zeros((n_points, nj)), frame_id)
+        _, _, _, off = _trajectory_head(self.buf)
+        # Writable views (the buffer is a bytearray): the first point and the strided rest.
+        first, _, off1, w0 = _trajectory_point(self.buf, off)
+        _, _, end1, w1 = _trajectory_point(self.buf, off1)
+        stride = end1 - off1
+        if stride % 8 or off1 + (n_points - 1) * stride != len(self.buf):
+            raise AssertionError("JointTrajectory points do not share one layout")  # pragma: no cover
+        m = n_points - 1
+        self._views = [(_strided(self.buf, dt, w0[i], 1, 8, width),
+                        _strided(self.buf, dt, w1[i], m, stride, width))
+                       for i, dt, width in ((1, "<f8", nj), (3, "<f8", nj), (8, "<i4", 2))]
+        self._tfs_ns: tuple[int, ...] | None = None
+        self.data = bytes(self.buf)
+
+    def _set(self, i: int, values: np.ndarray) -> None:
+        head, rest = self._views[i]
+        head[0] = values[0]
+        rest[:] = values[1:]
+
+    def fill(self, stamp_ns: int, time_from_start_ns: Sequence[int], positions: np.ndarray,
+             velocities: np.ndarray) -> bytes:
+        """Stamp (ns), point offsets from the stamp (ns, ints), positions/velocities (n, nj);
+        returns the serialized message."""
+        if len(time_from_start_ns) != self.n_points:
+            raise MessageError(f"time_from_start has {len(time_from_start_ns)} entries, "
+                               f"expected {self.n_points}")
+        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+        if stamp_ns < 0 or sec > _MAX_INT32:
+            raise MessageError(f"time {stamp_ns} ns is not a valid stamp")
+        struct.pack_into("<iI", self.buf, 4, sec, nanosec)
+        key = tuple(int(t) for t in time_from_start_ns)
+        if key != self._tfs_ns:   # the offsets rarely change: convert them once
+            secs = np.array([divmod(t, NS_PER_S) for t in key], dtype=np.int64)
+            if np.any(secs[:, 0] < _MIN_INT32) or np.any(secs[:, 0] > _MAX_INT32):
+                raise MessageError("a time_from_start overflows Duration.sec (int32)")
+            self._set(2, secs)
+            self._tfs_ns = key
+        self._set(0, positions)
+        self._set(1, velocities)
+        self.data = bytes(self.buf)
+        return self.data
+
+
 # --------------------------------------------------------------------------------------------
 # Diagnostics
 # --------------------------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
+from trajectory_msgs.msg import JointTrajectory
 
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S, SIDES, GaitDataError, GaitReference
@@ -132,13 +133,15 @@ class GaitReferenceNode(Node):
         self.n_points = 2 + int(math.ceil(ahead_ns / self._spacing_ns)) + 1
         self._ahead_ns = ahead_ns
         self._horizon_ns = cv.seconds_to_ns(cfg.horizon_s)
-        self._writer = cv.TrajectoryWriter(JOINTS, self.n_points)
+        # Serialized (conversions: the CDR fast path): ~5 us to fill against ~90 us for the
+        # message object and its serialization at 33 points.
+        self._writer = cv.RawTrajectoryWriter(JOINTS, self.n_points)
         self._offsets_ns = [i * self._spacing_ns for i in range(self.n_points)]
         self._blocks: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._pos = np.zeros((self.n_points, 2))
         self._vel = np.zeros((self.n_points, 2))
 
-        self._pub = self.create_publisher(type(self._writer.msg), cfg.reference_topic,
+        self._pub = self.create_publisher(JointTrajectory, cfg.reference_topic,
                                           common.REFERENCE_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
                                                common.DIAGNOSTICS_QOS)

@@ -48,7 +48,12 @@ histograms over the whole run (2 us bins) of the command latency (state publishe
 command of the step received; a command up to one period late is still measured, a step
 answered later than that counts as beyond every bin), of the period error |tick interval -
 1/rate_hz| and of the tick lateness against the timer's schedule. /diagnostics reports them as
-``run_*`` values (p50, p99, max), next to the 4096-step windows of ``latency_*``.
+``run_*`` values (p50, p99, max), next to the 4096-step windows of ``latency_*``. With
+``miss_log_path`` set, the plant also keeps the time window of every missed step of the run
+(CLOCK_MONOTONIC s, as ``time.perf_counter`` and ``time.monotonic`` give it in every process
+of the machine) and writes them as CSV when the node is destroyed, so that a benchmark can
+set each miss against what else happened on the machine at that instant (bench_realtime.py
+does, against a stall probe).
 
 Command validation (both modes): NaN/Inf, a wrong joint name, a wrong array length, non-empty
 position/velocity, a malformed stamp, or ``|value| > max_abs_command`` is rejected, counted
@@ -61,6 +66,7 @@ from __future__ import annotations
 import array
 import dataclasses
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -82,7 +88,8 @@ from gpcleg_ros.core.plant import DEFAULT_SUBSTEP_S, LegPlant
 from gpcleg_ros.core.sensors import SensorParams
 from gpcleg_ros.nodes import common
 from gpcleg_ros.parameters import (ParameterError, RuntimeUpdater, Spec, boolean, choice,
-                                   declare, float_list, floating, integer, string_list)
+                                   declare, float_list, floating, integer, string,
+                                   string_list)
 
 TIMING_MODES = ("realtime", "lockstep")
 #: Run statistics start this long after every expected joint first left the safe state.
@@ -90,6 +97,16 @@ RUN_STATS_SETTLE_S = 1.0
 #: Commands beyond this multiple of the drive's range (peak torque or voltage limit) are
 #: treated as faults and rejected; up to it they are accepted and the drive saturates them.
 COMMAND_RANGE_MARGIN = 1.5
+#: The miss log keeps at most this many rows (24 B each); later misses are only counted.
+MISS_LOG_MAX_ROWS = 1_000_000
+#: Header of the miss log CSV (``miss_log_path``).
+MISS_LOG_HEADER = (
+    "# leg_plant miss log: one row per missed step of the run-statistics window.\n"
+    "# from_s, to_s: CLOCK_MONOTONIC s. kind 0 = unanswered: the state published at from_s "
+    "had not got both commands at the tick to_s;\n"
+    "# kind 1 = lost tick: the timer tick due in (from_s, to_s] came a whole period late, its "
+    "period had no state to answer.\n"
+    "from_s,to_s,kind\n")
 
 _LEG_FIELDS = [f.name for f in dataclasses.fields(LegParams)]
 _LEG_UNITS = {"_m": "m", "_kg": "kg", "_kgm2": "kg m^2", "_Nms": "N m s/rad", "_Nm": "N m",
@@ -133,6 +150,7 @@ class LegPlantConfig:
     clock_every_n_steps: int
     diagnostics_period_s: float
     executor: str
+    miss_log_path: str
 
 
 def leg_plant_specs() -> list[Spec]:
@@ -173,6 +191,9 @@ def leg_plant_specs() -> list[Spec]:
              "callbacks per step at high rates; the gait reference's horizon_s must then exceed "
              "the longest controller horizon by n/rate_hz)", integer(ge=1, le=1000),
              unit="steps", read_only=True),
+        Spec("miss_log_path", "", "realtime: write the time window of every missed step of "
+             "the run statistics to this CSV file when the node is destroyed (empty = off; "
+             f"at most {MISS_LOG_MAX_ROWS} rows are kept)", string(), read_only=True),
     ]
     for name in _LEG_FIELDS:
         default = getattr(LegParams(), name)
@@ -320,6 +341,10 @@ class LegPlantNode(Node):
                 cfg.initial_velocity_rad_s if name == "initial_velocity_rad_s" else \
                 (cfg.rate_hz, cfg.substep_s)
             raise ParameterError(name, value, text) from None
+        if cfg.miss_log_path and not os.path.isdir(os.path.dirname(
+                os.path.abspath(cfg.miss_log_path))):
+            raise ParameterError("miss_log_path", cfg.miss_log_path,
+                                 "its directory does not exist")
         self.lockstep = cfg.timing_mode == "lockstep"
         self.expected = tuple(JOINTS.index(j) for j in cfg.command_joints)
         self._updater = RuntimeUpdater(self, self._specs, values, self._apply_runtime)
@@ -385,6 +410,8 @@ class LegPlantNode(Node):
         self._pend_stamp = -1             # a missed step whose late answer is still awaited
         self._pend_wall = 0.0
         self._pend_got = [False, False]
+        self._miss_log = array.array("d") if cfg.miss_log_path else None
+        self.miss_log_dropped = 0
         self._progress = 0
         self._seen_progress = -1
         self._wait_since = 0.0
@@ -620,15 +647,57 @@ class LegPlantNode(Node):
         self.run_period_error.add(abs(now - self._last_tick_wall - period))
         self.run_lateness.add(late_s if late_s > 0.0 else 0.0)
         fresh = self._fresh
+        log = self._miss_log
         for j in self.expected:
             if not fresh[j]:
                 self.run_step_misses += 1
                 self._pend_stamp = self.stamp_ns
                 self._pend_wall = self._pub_wall
                 self._pend_got[0], self._pend_got[1] = fresh[0], fresh[1]
+                if log is not None:
+                    self._log_miss(self._pub_wall, now, 0.0)
                 break
         # lost ticks: their periods had no state to answer (published late): misses
         self.run_step_misses += due - 1
+        if log is not None:
+            for _ in range(due - 1):
+                self._log_miss(self._last_tick_wall, now, 1.0)
+
+    def _log_miss(self, from_s: float, to_s: float, kind: float) -> None:
+        log = self._miss_log
+        assert log is not None
+        if len(log) >= 3 * MISS_LOG_MAX_ROWS:
+            self.miss_log_dropped += 1
+            return
+        log.append(from_s)
+        log.append(to_s)
+        log.append(kind)
+
+    def write_miss_log(self) -> int:
+        """Write the miss log to ``miss_log_path`` (CSV, see MISS_LOG_HEADER); rows written.
+
+        Called by ``destroy_node``; an unwritable path is logged as an error (the run's
+        statistics on /diagnostics are not affected)."""
+        log = self._miss_log
+        if log is None:
+            return 0
+        rows = len(log) // 3
+        try:
+            with open(self.cfg.miss_log_path, "w", encoding="ascii") as f:
+                f.write(MISS_LOG_HEADER)
+                for i in range(0, 3 * rows, 3):
+                    f.write(f"{log[i]:.9f},{log[i + 1]:.9f},{int(log[i + 2])}\n")
+                if self.miss_log_dropped:
+                    f.write(f"# {self.miss_log_dropped} later misses not kept\n")
+        except OSError as exc:
+            self.get_logger().error(f"miss_log_path {self.cfg.miss_log_path!r}: cannot write "
+                                    f"the miss log ({exc}); {rows} rows lost")
+            return 0
+        return rows
+
+    def destroy_node(self) -> None:
+        self.write_miss_log()
+        super().destroy_node()
 
     def _realtime_period(self, fresh_allowed: bool) -> None:
         """Commands, watchdog and safe state for one period, then integrate it."""

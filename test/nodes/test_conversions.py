@@ -222,6 +222,121 @@ def test_fuzz_trajectory(names, points) -> None:
     assert seg.positions.shape == (len(points), 2)
 
 
+# ---- serialized trajectories ---------------------------------------------------------------
+def _same_segment(a: cv.ReferenceSegment, b: cv.ReferenceSegment) -> None:
+    assert a.stamp_ns == b.stamp_ns
+    np.testing.assert_array_equal(a.times_ns, b.times_ns)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.velocities, b.velocities)
+
+
+@pytest.mark.parametrize("n", [2, 3, 33])
+@pytest.mark.parametrize("frame_id", ["", "a", "leg_base"])  # both alignments of point 0
+def test_raw_trajectory_writer_matches_the_message_writer(n: int, frame_id: str) -> None:
+    rng = np.random.default_rng(n)
+    pos, vel = rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    tfs = [i * 20_000_000 - 20_000_000 for i in range(n)]   # one point in the past
+    raw = cv.RawTrajectoryWriter(JOINTS, n, frame_id)
+    for stamp in (10**9 + 7, 3 * 10**9):                     # refilled in place
+        data = raw.fill(stamp, tfs, pos * stamp, vel)
+        back = deserialize_message(data, JointTrajectory)
+        ref = cv.TrajectoryWriter(JOINTS, n, frame_id).fill(stamp, tfs, pos * stamp, vel)
+        assert back.header.frame_id == frame_id and list(back.joint_names) == list(JOINTS)
+        _same_segment(cv.read_trajectory(back, JOINTS), cv.read_trajectory(ref, JOINTS))
+        assert all(len(p.accelerations) == 0 and len(p.effort) == 0 for p in back.points)
+        # gait_reference's messages take the strided fast path.
+        assert cv._read_uniform(data, JOINTS) is not None
+        _same_segment(cv.read_trajectory_raw(data, ("knee", "hip")),
+                      cv.read_trajectory(ref, ("knee", "hip")))
+
+
+def test_raw_trajectory_writer_refuses_a_wrong_point_count() -> None:
+    with pytest.raises(cv.MessageError, match="time_from_start has 2 entries, expected 3"):
+        cv.RawTrajectoryWriter(JOINTS, 3).fill(0, [0, 1], np.zeros((3, 2)), np.zeros((3, 2)))
+
+
+@pytest.mark.parametrize("mutate, pattern", [
+    (lambda m: setattr(m, "joint_names", ["hip", "ankle"]), "lacks joint 'knee'"),
+    (lambda m: setattr(m, "points", m.points[:1]), "expected >= 2"),
+    (lambda m: setattr(m.points[2], "velocities", array.array("d", [0.0])),
+     r"points\[2\].velocities has length 1, expected 2"),
+    (lambda m: m.points[1].positions.__setitem__(0, math.nan),
+     r"points\[1\].positions\[0\] = nan is not finite"),
+    (lambda m: m.points[0].velocities.__setitem__(1, math.inf),
+     r"points\[0\].velocities\[1\] = inf is not finite"),
+    (lambda m: setattr(m.points[3], "time_from_start", Duration(sec=0, nanosec=0)),
+     r"points\[3\].time_from_start = 0 s must be greater"),
+    (lambda m: setattr(m.header.stamp, "sec", -1), r"header.stamp.sec = -1 must be >= 0"),
+])
+def test_raw_trajectory_refused_with_the_same_reasons(mutate, pattern) -> None:
+    msg = _traj()
+    mutate(msg)
+    with pytest.raises(cv.MessageError, match=pattern):
+        cv.read_trajectory_raw(serialize_message(msg), JOINTS)
+
+
+@FUZZ
+@given(names=st.lists(st.sampled_from(["hip", "knee", "x"]), max_size=3),
+       frame=st.text(max_size=5),
+       points=st.lists(st.tuples(st.integers(-10**9, 10**9),
+                                 st.lists(floats_any, max_size=3),
+                                 st.lists(floats_any, max_size=3),
+                                 st.lists(floats_any, max_size=1)), max_size=5))
+def test_fuzz_raw_trajectory_agrees_with_the_message_path(names, frame, points) -> None:
+    msg = JointTrajectory(joint_names=names)
+    msg.header.frame_id = frame
+    for t, p, v, a in points:
+        msg.points.append(JointTrajectoryPoint(positions=p, velocities=v, accelerations=a,
+                                               time_from_start=cv.ns_to_duration(t)))
+    try:
+        want = cv.read_trajectory(msg, JOINTS)
+    except cv.MessageError as exc:
+        with pytest.raises(cv.MessageError) as got:
+            cv.read_trajectory_raw(serialize_message(msg), JOINTS)
+        assert str(got.value) == str(exc)
+        return
+    _same_segment(cv.read_trajectory_raw(serialize_message(msg), JOINTS), want)
+
+
+@FUZZ
+@given(names=st.permutations(["hip", "knee", "x"]).map(lambda p: p[:2] if "x" in p[2:] else p),
+       stamp=st.tuples(st.integers(-2, 3), st.integers(0, 2 * 10**9)),
+       points=st.lists(st.tuples(st.integers(-10**9, 10**9), floats_any, floats_any),
+                       min_size=2, max_size=6))
+def test_fuzz_raw_trajectory_uniform_layout(names, stamp, points) -> None:
+    """Messages shaped like gait_reference's (so the strided fast path runs) with any values:
+    the serialized path accepts and refuses exactly what the message path does."""
+    msg = JointTrajectory(joint_names=list(names))
+    msg.header.stamp = Time(sec=max(stamp[0], 0), nanosec=min(stamp[1], 10**9 - 1))
+    nn = len(names)
+    for t, p, v in points:
+        msg.points.append(JointTrajectoryPoint(positions=[p] * nn, velocities=[v] * nn,
+                                               time_from_start=cv.ns_to_duration(t)))
+    data = serialize_message(msg)
+    try:
+        want = cv.read_trajectory(msg, JOINTS)
+    except cv.MessageError as exc:
+        with pytest.raises(cv.MessageError) as got:
+            cv.read_trajectory_raw(data, JOINTS)
+        assert str(got.value) == str(exc)
+        return
+    _same_segment(cv.read_trajectory_raw(data, JOINTS), want)
+
+
+@FUZZ
+@given(data=st.binary(min_size=1, max_size=8), cut=st.integers(0, 400))
+def test_fuzz_corrupted_serialized_trajectory(data: bytes, cut: int) -> None:
+    good = cv.RawTrajectoryWriter(JOINTS, 5).fill(10**9, [i * 10**7 for i in range(5)],
+                                                  np.ones((5, 2)), np.ones((5, 2)))
+    bad = good[:cut] + data + good[cut + len(data):]
+    try:
+        seg = cv.read_trajectory_raw(bad, JOINTS)
+    except cv.MessageError:
+        return
+    assert np.all(np.diff(seg.times_ns) > 0)
+    assert np.all(np.isfinite(seg.positions)) and np.all(np.isfinite(seg.velocities))
+
+
 # ---- diagnostics ---------------------------------------------------------------------------
 def test_diagnostics_format() -> None:
     st_ = cv.diagnostic_status("n: x", cv.WARN, "msg", {"a": 1.23456789, "b": True, "c": [1.0, 2]})
@@ -289,7 +404,8 @@ def test_raw_command_refused_with_the_same_reasons(kw, pattern) -> None:
 @given(data=st.binary(max_size=80))
 def test_fuzz_raw_bytes_never_crash(data: bytes) -> None:
     for decode in (lambda b: cv.read_command_raw(b, "hip", 100.0),
-                   lambda b: cv.RawJointStateReader(JOINTS).read(b), cv.decode_clock):
+                   lambda b: cv.RawJointStateReader(JOINTS).read(b), cv.decode_clock,
+                   lambda b: cv.read_trajectory_raw(b, JOINTS)):
         try:
             decode(data)
         except cv.MessageError:

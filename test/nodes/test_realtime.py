@@ -3,7 +3,10 @@ reference stops (hold the last point, report it, no extrapolation)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
+import pytest
 from sensor_msgs.msg import JointState
 
 from gpcleg_ros import conversions as cv
@@ -11,6 +14,7 @@ from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes.gait_reference import GaitReferenceNode
 from gpcleg_ros.nodes.gpc_controller import GpcControllerNode
 from gpcleg_ros.nodes.leg_plant import LegPlantNode
+from gpcleg_ros.parameters import ParameterError
 
 WATCHDOG = 10
 RECOVERY = 3
@@ -87,3 +91,38 @@ def test_stale_reference_is_held_and_reported(graph, P) -> None:
     assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= hip.common.u_max_Nm)
     # The loop keeps running on the held reference.
     assert graph.spin_until(lambda: plant.safe == [False, False], 3.0)
+
+
+def test_miss_log_holds_every_missed_step_of_the_run(graph, P, tmp_path) -> None:
+    log_path = tmp_path / "misses.csv"
+    ctx = graph.ctx
+    plant = graph.add(LegPlantNode(context=ctx, parameter_overrides=P(
+        timing_mode="realtime", watchdog_periods=1000, recovery_periods=RECOVERY,
+        miss_log_path=str(log_path))))
+    graph.add(GaitReferenceNode(context=ctx, parameter_overrides=P()))
+    ctls = {j: graph.add(GpcControllerNode(f"gpc_{j}", joint=j, context=ctx,
+                                           parameter_overrides=P())) for j in JOINTS}
+    assert graph.spin_until(lambda: plant.run_steps > 5, 5.0), "run statistics did not start"
+    graph.remove(ctls["knee"])  # from here every step misses the knee's answer
+    misses0 = plant.run_step_misses
+    assert graph.spin_until(lambda: plant.run_step_misses >= misses0 + 20, 3.0)
+    graph.remove(plant)  # destroy_node writes the log
+    lines = log_path.read_text().splitlines()
+    assert lines[0].startswith("# leg_plant miss log") and "from_s,to_s,kind" in lines
+    rows = np.array([[float(x) for x in ln.split(",")] for ln in lines
+                     if ln and not ln.startswith(("#", "from_s"))])
+    assert rows.shape == (plant.run_step_misses, 3)
+    assert set(rows[:, 2]) <= {0.0, 1.0}
+    assert np.all(rows[:, 1] > rows[:, 0]) and np.all(np.diff(rows[:, 1]) >= 0.0)
+    # The windows are in this process's CLOCK_MONOTONIC and end within the test.
+    assert rows[-1, 1] <= time.monotonic() and rows[-1, 1] > time.monotonic() - 10.0
+    # An unanswered step's window spans about one period (publish -> next tick).
+    unanswered = rows[rows[:, 2] == 0.0]
+    assert len(unanswered) >= 20
+    assert np.median(unanswered[:, 1] - unanswered[:, 0]) < 3 * plant.dt_ns * 1e-9
+
+
+def test_miss_log_in_a_missing_directory_is_refused_at_start(ros_context, P, tmp_path) -> None:
+    bad = tmp_path / "no_such_dir" / "misses.csv"
+    with pytest.raises(ParameterError, match="miss_log_path.*directory does not exist"):
+        LegPlantNode(context=ros_context, parameter_overrides=P(miss_log_path=str(bad)))
