@@ -1,14 +1,16 @@
-"""Fixtures for the in-process node tests: a private rclpy context and a graph builder.
+"""Fixtures for the node tests: a private rclpy context and a graph builder.
 
 Every test gets its own rclpy Context (and the session's private DDS domain with discovery
-OFF, from test/conftest.py), so it only ever sees the traffic it made.
+OFF, from test/conftest.py), so it only ever sees the traffic it made. Tests that talk to child
+processes take ``localhost_ros_context`` instead: the same private context, initialised with
+the children's environment (the session's domain, discovery limited to localhost).
 """
 
 from __future__ import annotations
 
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 
 import pytest
 import rclpy
@@ -87,15 +89,31 @@ class Graph:
         self.executor.shutdown()
 
 
-@pytest.fixture
-def ros_context():
-    """A private, initialised rclpy Context, shut down after the test."""
+def _private_context() -> Iterator[Context]:
+    """A new, initialised rclpy Context, shut down afterwards (rcl reads ROS_DOMAIN_ID and
+    ROS_AUTOMATIC_DISCOVERY_RANGE from the environment at init)."""
     ctx = Context()
     rclpy.init(context=ctx)
     try:
         yield ctx
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def ros_context() -> Iterator[Context]:
+    """A private, initialised rclpy Context (discovery OFF), shut down after the test."""
+    yield from _private_context()
+
+
+@pytest.fixture
+def localhost_ros_context(ros_env, monkeypatch) -> Iterator[Context]:
+    """A private rclpy Context in this process that can talk to the test's child processes:
+    initialised with their domain and localhost discovery (see test/conftest.py
+    isolated_ros_env), shut down after the test; the environment is restored after that."""
+    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        monkeypatch.setenv(key, ros_env[key])
+    yield from _private_context()
 
 
 @pytest.fixture

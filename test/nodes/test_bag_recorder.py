@@ -35,19 +35,6 @@ REPO = Path(__file__).resolve().parents[2]
 TOPICS = {"/joint_states": 30, "/hip/command": 17}
 
 
-@pytest.fixture
-def ros_ctx(ros_env, monkeypatch):
-    """An rclpy context in this process that can talk to the child processes."""
-    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-        monkeypatch.setenv(key, ros_env[key])
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.try_shutdown(context=ctx)
-
-
 def _start_recorder(out: Path, storage: str, ros_env: dict[str, str], *extra: str):
     env = dict(ros_env)
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
@@ -111,10 +98,11 @@ def _assert_content(bag_path: Path) -> None:
 @pytest.mark.parametrize(("sig", "storage"), [
     pytest.param(signal.SIGINT, "mcap", id="SIGINT-mcap"),
     pytest.param(signal.SIGTERM, "sqlite3", id="SIGTERM-sqlite3")])
-def test_signal_closes_bag_with_every_message(tmp_path, ros_env, ros_ctx, sig, storage):
+def test_signal_closes_bag_with_every_message(tmp_path, ros_env, localhost_ros_context, sig,
+                                              storage):
     out = tmp_path / "bag"
     proc = _start_recorder(out, storage, ros_env, "-p", "flush_period_s:=0.0")
-    h = _Harness(ros_ctx)
+    h = _Harness(localhost_ros_context)
     try:
         h.publish_all()
         proc.send_signal(sig)
@@ -132,10 +120,10 @@ def test_signal_closes_bag_with_every_message(tmp_path, ros_env, ros_ctx, sig, s
 
 @pytest.mark.slow
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_sigkill_leaves_what_was_flushed(tmp_path, ros_env, ros_ctx, storage):
+def test_sigkill_leaves_what_was_flushed(tmp_path, ros_env, localhost_ros_context, storage):
     out = tmp_path / "bag"
     proc = _start_recorder(out, storage, ros_env, "-p", "flush_period_s:=0.1")
-    h = _Harness(ros_ctx)
+    h = _Harness(localhost_ros_context)
     total = sum(TOPICS.values())
     try:
         h.publish_all()

@@ -265,23 +265,10 @@ class Watch:
 
 
 @pytest.fixture
-def watcher_ctx(ros_env, monkeypatch):
-    """A context in this process that can talk to the children (localhost discovery)."""
-    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-        monkeypatch.setenv(key, ros_env[key])
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.try_shutdown(context=ctx)
-
-
-@pytest.fixture
-def running(ros_env, watcher_ctx):
+def running(ros_env, localhost_ros_context):
     """The four processes with the loop closed: both drives driven, commands answering."""
     graph = Graph(ros_env)
-    watch = Watch(watcher_ctx, graph)
+    watch = Watch(localhost_ros_context, graph)
     try:
         for name in ("leg_plant", "gait_reference", "gpc_hip", "gpc_knee"):
             graph.start(name)

@@ -19,7 +19,6 @@ from pathlib import Path
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 
@@ -57,21 +56,8 @@ def _stop(procs: list[subprocess.Popen]) -> list[tuple[int, str]]:
     return out
 
 
-@pytest.fixture
-def watcher(ros_env, monkeypatch):
-    """A context in this process that can talk to the children (localhost discovery)."""
-    for key in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE"):
-        monkeypatch.setenv(key, ros_env[key])
-    ctx = Context()
-    rclpy.init(context=ctx)
-    try:
-        yield ctx
-    finally:
-        rclpy.try_shutdown(context=ctx)
-
-
 @pytest.mark.slow
-def test_separate_processes_close_the_loop_in_realtime(ros_env, watcher) -> None:
+def test_separate_processes_close_the_loop_in_realtime(ros_env, localhost_ros_context) -> None:
     env = dict(ros_env)
     procs = [
         _start([_script("leg_plant"), "--ros-args", "-p", "timing_mode:=realtime",
@@ -82,7 +68,7 @@ def test_separate_processes_close_the_loop_in_realtime(ros_env, watcher) -> None
         _start([_script("gpc_controller"), "--ros-args", "-r", "__node:=gpc_knee",
                 "-p", "joint:=knee"], env),
     ]
-    node = rclpy.create_node("watcher", context=watcher)
+    node = rclpy.create_node("watcher", context=localhost_ros_context)
     qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
     states: list[int] = []
     cmds: dict[str, list[int]] = {"hip": [], "knee": []}
@@ -99,7 +85,7 @@ def test_separate_processes_close_the_loop_in_realtime(ros_env, watcher) -> None
             if st.name.startswith("leg_plant: ") and st.name.endswith(" drive"):
                 drives[st.name.split()[1]] = st.message
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos)
-    ex = make_executor("events", context=watcher)
+    ex = make_executor("events", context=localhost_ros_context)
     ex.add_node(node)
 
     def answered(j: str) -> int:
