@@ -274,3 +274,68 @@ def torque_to_voltage(p: MotorParams | Sequence[MotorParams], torque_Nm: float |
         raise ValueError(f"torque_to_voltage: {len(p)} motors, {tau.size} torques, {vel.size} "
                          "velocities: must match")
     return np.array([torque_to_voltage(pj, tj, wj) for pj, tj, wj in zip(p, tau, vel)])
+
+
+def voltage_to_torque(p: MotorParams | Sequence[MotorParams], voltage_V: float | np.ndarray,
+                      joint_velocity: float | np.ndarray) -> float | np.ndarray:
+    """Joint torque r Kt i that a winding voltage drives at joint speed q', N m.
+
+    tau = r Kt (v - Kb r q') / R, the inverse of :func:`torque_to_voltage`; no limits (see
+    :func:`voltage_mode_torque_range` for what the drive can deliver). Vectorised like
+    :func:`motor_current`.
+    """
+    if isinstance(p, MotorParams):
+        return (p.torque_per_amp_Nm_A
+                * (float(voltage_V) - p.back_emf_Vs * p.gear_ratio * float(joint_velocity))
+                / p.resistance_ohm)
+    v = np.asarray(voltage_V, dtype=float).reshape(-1)
+    vel = np.asarray(joint_velocity, dtype=float).reshape(-1)
+    if not (len(p) == v.size == vel.size):
+        raise ValueError(f"voltage_to_torque: {len(p)} motors, {v.size} voltages, {vel.size} "
+                         "velocities: must match")
+    return np.array([voltage_to_torque(pj, vj, wj) for pj, vj, wj in zip(p, v, vel)])
+
+
+def voltage_mode_torque_range(p: MotorParams, joint_velocity: float) -> tuple[float, float]:
+    """Joint torques (lo, hi) in N m a VOLTAGE-mode drive can deliver at joint speed q' (rad/s).
+
+    The winding voltage is clipped to +-V (``voltage_limit_V``), so the current spans
+    [(-V - Kb r q')/R, (V - Kb r q')/R], and the drive's current limit cuts that to
+    [-I_max, I_max]; times r Kt. When back-EMF alone exceeds V + R I_max (over-speed) the two
+    intervals do not overlap and every voltage gives the current limit on the side back-EMF
+    pushes to, so lo = hi (the same rule as :func:`motor_current`). Raises ValueError for a
+    non-finite velocity.
+    """
+    w = float(joint_velocity)
+    if not math.isfinite(w):
+        raise ValueError(f"voltage_mode_torque_range({p.name}): joint_velocity = {w!r}: "
+                         "must be finite")
+    emf = p.back_emf_Vs * p.gear_ratio * w
+    v_max, res, i_max = p.voltage_limit_V, p.resistance_ohm, p.current_limit_A
+    i_lo = max(-i_max, (-v_max - emf) / res)
+    i_hi = min(i_max, (v_max - emf) / res)
+    if i_lo > i_hi:
+        # Over-speed: (V - emf)/R < -I_max (moving forward) or (-V - emf)/R > I_max (backward).
+        i_lo = i_hi = -i_max if emf > 0.0 else i_max
+    rkt = p.torque_per_amp_Nm_A
+    return rkt * i_lo, rkt * i_hi
+
+
+def voltage_mode_torque_limits(p: MotorParams, joint_velocity: float,
+                               u_min: float = -math.inf, u_max: float = math.inf
+                               ) -> tuple[float, float]:
+    """Torque range (lo, hi) in N m a controller limited to [u_min, u_max] actually applies
+    through a VOLTAGE-mode drive at joint speed q' (rad/s): the controller's clamp followed by
+    the drive's (the voltage clip and the current limit, :func:`voltage_mode_torque_range`).
+
+    A controller that saturates its command to (lo, hi) and converts it with
+    :func:`torque_to_voltage` commands a voltage within the supply, and its anti-windup then
+    sees the torque the motor produces (to the accuracy of p and q'). Both clamps are monotone,
+    so the composition is the intersection of the two ranges; when they do not overlap, it is
+    the single torque of the drive's range nearest the controller's (lo = hi).
+    """
+    d_lo, d_hi = voltage_mode_torque_range(p, joint_velocity)
+    lo, hi = max(u_min, d_lo), min(u_max, d_hi)
+    if lo > hi:
+        lo = hi = d_hi if d_hi < u_min else d_lo
+    return lo, hi

@@ -10,9 +10,14 @@ One node drives one joint. Per state on /joint_states (stamp t):
 3. ``u = controller.step(y, w, u_ff)`` (core JointController), optionally with the reference
    feedforward of the stage-1 model (GPC only);
 4. publish ``/<joint>/command`` (JointState, ``effort=[u]``) stamped t, the answered state's
-   stamp. In voltage command mode the torque demand becomes a winding voltage through
-   ``actuator.torque_to_voltage`` with the joint's default (datasheet) motor, clipped to the
-   drive's voltage range.
+   stamp.
+
+Voltage command mode. The torque demand becomes a winding voltage through
+``actuator.torque_to_voltage`` with the joint's default (datasheet) motor and the measured
+velocity (back-EMF). The controller steps with its torque limits narrowed to what the
+voltage-limited drive can deliver at that velocity (``actuator.voltage_mode_torque_limits``), so the voltage stays within the supply and
+the anti-windup (GPC memory, integrators) holds the torque actually applied instead of winding
+up while the voltage is clipped.
 
 Reference handling. A message is resampled once onto every controller sample time it covers
 (the grid is the state stamps, t0 + k Ts); a step then only slices that table. Because the
@@ -39,6 +44,7 @@ last command); otherwise set_parameters is refused with the reason and nothing c
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -52,9 +58,10 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from gpcleg_ros import conversions as cv
-from gpcleg_ros.core.actuator import DEFAULT_MOTORS, DriveMode, torque_to_voltage
+from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, torque_to_voltage,
+                                      voltage_mode_torque_limits)
 from gpcleg_ros.core.gait import hermite_resample
-from gpcleg_ros.core.gpc import JointController
+from gpcleg_ros.core.gpc import ControlOutput, JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
 from gpcleg_ros.parameters import (ParameterError, RuntimeUpdater, Spec, choice, declare,
@@ -91,11 +98,13 @@ def controller_common_specs(joint: str) -> list[Spec]:
         Spec("command_mode", "torque", "what the command means: torque (N m) or voltage (V); "
              "must match the plant", choice([m.value for m in DriveMode]), read_only=True),
         Spec("u_min_Nm", -round(peak, 3), "lower torque limit of the controller (anti-windup); "
-             "default: -(peak joint torque of the default actuator)", floating(allow_inf=True),
-             unit="N m"),
+             "default: -(peak joint torque of the default actuator); voltage command mode also "
+             "limits to what the motor can deliver at the measured speed",
+             floating(allow_inf=True), unit="N m"),
         Spec("u_max_Nm", round(peak, 3), "upper torque limit of the controller (anti-windup); "
-             "default: peak joint torque of the default actuator", floating(allow_inf=True),
-             unit="N m"),
+             "default: peak joint torque of the default actuator; voltage command mode also "
+             "limits to what the motor can deliver at the measured speed",
+             floating(allow_inf=True), unit="N m"),
         Spec("reference_topic", common.REFERENCE_TOPIC, "reference input topic",
              string(nonempty=True), read_only=True),
         Spec("state_topic", common.JOINT_STATES_TOPIC, "joint state input topic",
@@ -144,6 +153,10 @@ class JointControllerNode(Node):
         self._ts_ns = cv.seconds_to_ns(self.sample_time_s)
         self.voltage_mode = self.common.command_mode == DriveMode.VOLTAGE.value
         self._motor = DEFAULT_MOTORS[self.joint_index]
+        # The controller params last narrowed to the drive's torque range (voltage mode),
+        # keyed by the controller they belong to and the limits: the range is often constant
+        # (current limit), and a run-time swap must not reuse the old controller's params.
+        self._limited: tuple[Any, float, float, Any] | None = None
         self.controller: JointController = self._build(values)
         self._updater = RuntimeUpdater(
             self, self._specs, values, self._apply_runtime,
@@ -380,12 +393,21 @@ class JointControllerNode(Node):
             self.get_logger().info("reference covers the horizon again")
         j = self.joint_index
         u_ff = self.feedforward(w) if self._segments else 0.0
-        out = self.controller.step(y, w[:, j], u_ff)
+        if self.voltage_mode:
+            # Saturate to the torque the drive can deliver at this speed, not only to
+            # u_min/u_max: the anti-windup then holds what is applied while the voltage clips.
+            lo, hi = voltage_mode_torque_limits(self._motor, dq, self.common.u_min_Nm,
+                                                self.common.u_max_Nm)
+            out = self._step_within(y, w[:, j], u_ff, lo, hi)
+        else:
+            out = self.controller.step(y, w[:, j], u_ff)
         u = out.u
         saturated = out.saturated
         if self.voltage_mode:
             u = float(torque_to_voltage(self._motor, u, dq))
             vmax = self._motor.voltage_limit_V
+            # Reached only by rounding, or over-speed (the drive's current limit then holds
+            # the torque the controller was told).
             if u > vmax or u < -vmax:
                 u = vmax if u > vmax else -vmax
                 saturated = True
@@ -403,6 +425,30 @@ class JointControllerNode(Node):
         self._step_time_sum += dt
         if dt > self._step_time_max:
             self._step_time_max = dt
+
+    def _step_within(self, y: float, w: np.ndarray, u_ff: float, lo: float, hi: float
+                     ) -> ControlOutput:
+        """``controller.step`` with the command limits of this sample, (lo, hi) in N m.
+
+        The core controllers (GpcIController, PidController) read ``params.u_min`` and
+        ``params.u_max`` in every step and apply their anti-windup against them, so the step
+        runs with a copy of ``params`` holding (lo, hi); ``params`` is restored after it.
+        """
+        ctl: Any = self.controller
+        p = ctl.params
+        if lo == p.u_min and hi == p.u_max:
+            return ctl.step(y, w, u_ff)
+        c = self._limited
+        if c is not None and c[0] is ctl and c[1] == lo and c[2] == hi:
+            narrowed = c[3]
+        else:
+            narrowed = dataclasses.replace(p, u_min=lo, u_max=hi)
+            self._limited = (ctl, lo, hi, narrowed)
+        ctl.params = narrowed
+        try:
+            return ctl.step(y, w, u_ff)
+        finally:
+            ctl.params = p
 
     # ---- diagnostics ---------------------------------------------------------------------
     @property
