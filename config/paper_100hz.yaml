@@ -16,6 +16,34 @@
 # Every value here is also the node's built-in default; the file spells them out.
 # YAML note: rcl refuses lists that mix ints and floats -- write 0.0, not 0.
 
+# The joint actuators, shared by leg_plant and the controllers: a "/**" section reaches every
+# node, and each declares only what it uses (the plant both motors, a controller its joint's,
+# which voltage command mode converts torque to volts with), so the controllers' motor is the
+# plant's by construction. Values: the datasheet defaults (core.actuator.DEFAULT_MOTORS, maxon
+# EC-4pole 30 305014 + ESCON 70/10), written out exactly. Change a motor here, not in a node's
+# section: rcl applies sections in file order, so a node section below would override this one
+# for that node alone (and the controller would convert with another motor than the plant's).
+/**:
+  ros__parameters:
+    hip_motor.rotor_inertia_kgm2: 3.33e-06           # 33.3 g cm^2
+    hip_motor.viscous_friction_Nms: 5.677657224963043e-06   # Kt I0 / w0 (assumption)
+    hip_motor.torque_constant_NmA: 0.0206
+    hip_motor.back_emf_Vs: 0.02053612168927682       # 60 / (2 pi 465 rpm/V)
+    hip_motor.resistance_ohm: 0.21
+    hip_motor.gear_ratio: 150.0
+    hip_motor.supply_voltage_V: 36.0
+    hip_motor.current_limit_A: 24.0                  # peak joint torque 74.16 N m
+    hip_motor.max_output_fraction: 0.95              # winding voltage up to 34.2 V
+    knee_motor.rotor_inertia_kgm2: 3.33e-06
+    knee_motor.viscous_friction_Nms: 5.677657224963043e-06
+    knee_motor.torque_constant_NmA: 0.0206
+    knee_motor.back_emf_Vs: 0.02053612168927682
+    knee_motor.resistance_ohm: 0.21
+    knee_motor.gear_ratio: 50.0
+    knee_motor.supply_voltage_V: 36.0
+    knee_motor.current_limit_A: 16.0                 # peak joint torque 16.48 N m
+    knee_motor.max_output_fraction: 0.95
+
 leg_plant:
   ros__parameters:
     rate_hz: 100.0

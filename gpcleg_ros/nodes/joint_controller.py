@@ -13,9 +13,11 @@ One node drives one joint. Per state on /joint_states (stamp t):
    stamp.
 
 Voltage command mode. The torque demand becomes a winding voltage through
-``actuator.torque_to_voltage`` with the joint's default (datasheet) motor and the measured
-velocity (back-EMF). The controller steps with its torque limits narrowed to what the
-voltage-limited drive can deliver at that velocity (``actuator.voltage_mode_torque_limits``), so the voltage stays within the supply and
+``actuator.torque_to_voltage`` with the joint's motor as the node's ``<joint>_motor.*``
+parameters give it (the plant's parameter names: one ``/**`` section of the parameters file
+configures both, see :func:`motor_specs`) and the measured velocity (back-EMF). The controller
+steps with its torque limits narrowed to what the voltage-limited drive can deliver at that
+velocity (``actuator.voltage_mode_torque_limits``), so the voltage stays within the supply and
 the anti-windup (GPC memory, integrators) holds the torque actually applied instead of winding
 up while the voltage is clipped.
 
@@ -58,14 +60,14 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from gpcleg_ros import conversions as cv
-from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, torque_to_voltage,
-                                      voltage_mode_torque_limits)
+from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, MotorParams,
+                                      torque_to_voltage, voltage_mode_torque_limits)
 from gpcleg_ros.core.gait import hermite_resample
 from gpcleg_ros.core.gpc import ControlOutput, JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
-from gpcleg_ros.parameters import (ParameterError, RuntimeUpdater, Spec, choice, declare,
-                                   floating, string)
+from gpcleg_ros.parameters import (Check, ParameterError, RuntimeUpdater, Spec, choice,
+                                   declare, floating, string)
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,54 @@ class ControllerCommon:
     command_topic: str
     diagnostics_period_s: float
     executor: str
+    motor: MotorParams       # the joint's actuator, from the <joint>_motor.* parameters
+
+
+#: MotorParams fields a controller takes as parameters, with unit and rule: the same names,
+#: units and rules as leg_plant's ``<joint>_motor.*`` (test_joint_controller_voltage checks).
+MOTOR_FIELDS: dict[str, tuple[str, Check]] = {
+    "rotor_inertia_kgm2": ("kg m^2", floating(gt=0.0)),
+    "viscous_friction_Nms": ("N m s/rad", floating(ge=0.0)),
+    "torque_constant_NmA": ("N m/A", floating(gt=0.0)),
+    "back_emf_Vs": ("V s/rad", floating(gt=0.0)),
+    "resistance_ohm": ("ohm", floating(gt=0.0)),
+    "gear_ratio": ("", floating(gt=0.0)),
+    "supply_voltage_V": ("V", floating(gt=0.0)),
+    "current_limit_A": ("A", floating(gt=0.0)),
+    "max_output_fraction": ("", floating(gt=0.0, le=1.0)),
+}
+
+
+def motor_specs(joint: str) -> list[Spec]:
+    """``<joint>_motor.*``: the actuator of ``joint`` (defaults: the datasheet DEFAULT_MOTORS).
+
+    Decision: a controller knows its motor from parameters of its own, declared under the
+    plant's names (``hip_motor.resistance_ohm``, ...), read-only like the plant's, and
+    validated into ``ControllerCommon.motor``. A node cannot read another node's parameters
+    at start-up without depending on it running, so the parameters file is the single source:
+    a ``/**`` section holding ``hip_motor.*`` and ``knee_motor.*`` reaches leg_plant and every
+    controller (each reads its own joint's), and they agree by construction.
+    """
+    m = DEFAULT_MOTORS[JOINTS.index(joint)]
+    return [
+        Spec(f"{joint}_motor.{name}", getattr(m, name),
+             f"{joint} actuator {name} (default: {m.name}); voltage command mode converts the "
+             "torque demand to volts and limits it with this motor. Same name, unit and rule "
+             "as leg_plant's parameter: set both from one '/**' section of the parameters "
+             "file so the controller's motor is the plant's", check, unit=unit, read_only=True)
+        for name, (unit, check) in MOTOR_FIELDS.items()
+    ]
+
+
+def motor_from(values: dict[str, Any], joint: str) -> MotorParams:
+    """The joint's MotorParams from validated ``<joint>_motor.*`` values (as leg_plant builds
+    its own: the datasheet motor with these fields replaced); ParameterError if the core
+    refuses the combination."""
+    kw = {n: values[f"{joint}_motor.{n}"] for n in MOTOR_FIELDS}
+    try:
+        return dataclasses.replace(DEFAULT_MOTORS[JOINTS.index(joint)], **kw)
+    except ValueError as exc:
+        raise ParameterError(f"{joint}_motor.*", kw, str(exc)) from None
 
 
 def joint_spec(default: str = "hip") -> Spec:
@@ -99,11 +149,11 @@ def controller_common_specs(joint: str) -> list[Spec]:
              "must match the plant", choice([m.value for m in DriveMode]), read_only=True),
         Spec("u_min_Nm", -round(peak, 3), "lower torque limit of the controller (anti-windup); "
              "default: -(peak joint torque of the default actuator); voltage command mode also "
-             "limits to what the motor can deliver at the measured speed",
+             "limits to what the <joint>_motor can deliver at the measured speed",
              floating(allow_inf=True), unit="N m"),
         Spec("u_max_Nm", round(peak, 3), "upper torque limit of the controller (anti-windup); "
              "default: peak joint torque of the default actuator; voltage command mode also "
-             "limits to what the motor can deliver at the measured speed",
+             "limits to what the <joint>_motor can deliver at the measured speed",
              floating(allow_inf=True), unit="N m"),
         Spec("reference_topic", common.REFERENCE_TOPIC, "reference input topic",
              string(nonempty=True), read_only=True),
@@ -111,7 +161,7 @@ def controller_common_specs(joint: str) -> list[Spec]:
              string(nonempty=True), read_only=True),
         Spec("command_topic", "", "command output topic (empty: /<joint>/command)",
              string(), read_only=True),
-    ] + common.common_specs()
+    ] + motor_specs(joint) + common.common_specs()
 
 
 @dataclass
@@ -152,7 +202,7 @@ class JointControllerNode(Node):
         self.sample_time_s = 1.0 / self.common.rate_hz
         self._ts_ns = cv.seconds_to_ns(self.sample_time_s)
         self.voltage_mode = self.common.command_mode == DriveMode.VOLTAGE.value
-        self._motor = DEFAULT_MOTORS[self.joint_index]
+        self._motor = self.common.motor   # read-only parameters: fixed for the node's life
         # The controller params last narrowed to the drive's torque range (voltage mode),
         # keyed by the controller they belong to and the limits: the range is often constant
         # (current limit), and a run-time swap must not reuse the old controller's params.
@@ -234,7 +284,8 @@ class JointControllerNode(Node):
                                  f"must be < u_max_Nm = {values['u_max_Nm']!r}")
 
     def _common_from(self, values: dict[str, Any]) -> ControllerCommon:
-        return ControllerCommon(**{f: values[f] for f in ControllerCommon.__dataclass_fields__})
+        fields = {f: values[f] for f in ControllerCommon.__dataclass_fields__ if f != "motor"}
+        return ControllerCommon(**fields, motor=motor_from(values, values["joint"]))
 
     def _build(self, values: dict[str, Any]) -> JointController:
         return self.build_controller(values, self.sample_time_s, values["u_min_Nm"],
