@@ -186,21 +186,32 @@ def test_trajectory_reorders_joints() -> None:
     np.testing.assert_array_equal(seg.positions[0], [1.0, 0.0])
 
 
-@pytest.mark.parametrize("mutate, pattern", [
+TRAJECTORY_ERRORS = [
     (lambda m: setattr(m, "joint_names", ["hip", "ankle"]), "lacks joint 'knee'"),
     (lambda m: setattr(m, "points", m.points[:1]), "expected >= 2"),
     (lambda m: setattr(m.points[2], "velocities", array.array("d", [0.0])),
      r"points\[2\].velocities has length 1, expected 2"),
     (lambda m: m.points[1].positions.__setitem__(0, math.nan),
      r"points\[1\].positions\[0\] = nan is not finite"),
+    (lambda m: m.points[0].velocities.__setitem__(1, math.inf),
+     r"points\[0\].velocities\[1\] = inf is not finite"),
     (lambda m: setattr(m.points[3], "time_from_start", Duration(sec=0, nanosec=0)),
      r"points\[3\].time_from_start = 0 s must be greater"),
-])
-def test_trajectory_errors(mutate, pattern) -> None:
+    (lambda m: setattr(m.header.stamp, "sec", -1), r"header.stamp.sec = -1 must be >= 0"),
+]
+
+
+@pytest.mark.parametrize("mutate, pattern", TRAJECTORY_ERRORS)
+@pytest.mark.parametrize("serialized", [False, True])
+def test_trajectory_errors(mutate, pattern, serialized: bool) -> None:
+    """The message path and the serialized path refuse the same messages, same text."""
     msg = _traj()
     mutate(msg)
     with pytest.raises(cv.MessageError, match=pattern):
-        cv.read_trajectory(msg, JOINTS)
+        if serialized:
+            cv.read_trajectory_raw(serialize_message(msg), JOINTS)
+        else:
+            cv.read_trajectory(msg, JOINTS)
 
 
 @FUZZ
@@ -253,26 +264,6 @@ def test_raw_trajectory_writer_matches_the_message_writer(n: int, frame_id: str)
 def test_raw_trajectory_writer_refuses_a_wrong_point_count() -> None:
     with pytest.raises(cv.MessageError, match="time_from_start has 2 entries, expected 3"):
         cv.RawTrajectoryWriter(JOINTS, 3).fill(0, [0, 1], np.zeros((3, 2)), np.zeros((3, 2)))
-
-
-@pytest.mark.parametrize("mutate, pattern", [
-    (lambda m: setattr(m, "joint_names", ["hip", "ankle"]), "lacks joint 'knee'"),
-    (lambda m: setattr(m, "points", m.points[:1]), "expected >= 2"),
-    (lambda m: setattr(m.points[2], "velocities", array.array("d", [0.0])),
-     r"points\[2\].velocities has length 1, expected 2"),
-    (lambda m: m.points[1].positions.__setitem__(0, math.nan),
-     r"points\[1\].positions\[0\] = nan is not finite"),
-    (lambda m: m.points[0].velocities.__setitem__(1, math.inf),
-     r"points\[0\].velocities\[1\] = inf is not finite"),
-    (lambda m: setattr(m.points[3], "time_from_start", Duration(sec=0, nanosec=0)),
-     r"points\[3\].time_from_start = 0 s must be greater"),
-    (lambda m: setattr(m.header.stamp, "sec", -1), r"header.stamp.sec = -1 must be >= 0"),
-])
-def test_raw_trajectory_refused_with_the_same_reasons(mutate, pattern) -> None:
-    msg = _traj()
-    mutate(msg)
-    with pytest.raises(cv.MessageError, match=pattern):
-        cv.read_trajectory_raw(serialize_message(msg), JOINTS)
 
 
 @FUZZ
