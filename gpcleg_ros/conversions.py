@@ -464,6 +464,8 @@ _MAX_SEQUENCE = 1 << 16  # refuse absurd counts before allocating
 
 
 class _Stamp:
+    """(sec, nanosec) of a decoded Time or Duration."""
+
     __slots__ = ("sec", "nanosec")
 
     def __init__(self, sec: int, nanosec: int) -> None:
@@ -765,18 +767,10 @@ class RawClockWriter:
 # starts 8-aligned again; one that starts at 4 mod 8 is 60 bytes. So every point after the
 # first has one layout at a constant stride when all have the same counts, and numpy reads
 # them (and the first, by its own offsets) with strided views.
-class _Duration:
-    __slots__ = ("sec", "nanosec")
-
-    def __init__(self, sec: int, nanosec: int) -> None:
-        self.sec = sec
-        self.nanosec = nanosec
-
-
 class _RawPoint:
     __slots__ = ("positions", "velocities", "accelerations", "effort", "time_from_start")
 
-    def __init__(self, arrays: list[tuple[float, ...]], tfs: _Duration) -> None:
+    def __init__(self, arrays: list[tuple[float, ...]], tfs: _Stamp) -> None:
         self.positions, self.velocities, self.accelerations, self.effort = arrays
         self.time_from_start = tfs
 
@@ -824,7 +818,7 @@ def _trajectory_head(buf: bytes) -> tuple[_Header, list[str], int, int]:
     return _Header(_Stamp(sec, nanosec), frame_id), names, n_points, off + 4
 
 
-def _trajectory_point(buf: bytes, off: int) -> tuple[list[tuple[float, ...]], _Duration, int,
+def _trajectory_point(buf: bytes, off: int) -> tuple[list[tuple[float, ...]], _Stamp, int,
                                                      list[int]]:
     """One point at ``off``: its four arrays, time_from_start, the end offset and the offsets
     of [positions count, positions data, velocities count, velocities data, ..., time]."""
@@ -845,7 +839,7 @@ def _trajectory_point(buf: bytes, off: int) -> tuple[list[tuple[float, ...]], _D
     off = _pad(off, 4)
     where.append(off)
     sec, nanosec = struct.unpack_from("<iI", buf, off)
-    return arrays, _Duration(sec, nanosec), off + 8, where
+    return arrays, _Stamp(sec, nanosec), off + 8, where
 
 
 def decode_trajectory(buf: bytes) -> RawJointTrajectory:
