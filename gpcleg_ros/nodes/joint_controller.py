@@ -249,8 +249,11 @@ class JointControllerNode(Node):
         self._cmd_pub = self.create_publisher(JointState, topic, common.COMMAND_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
                                                common.DIAGNOSTICS_QOS)
+        # Serialized too (conversions.read_trajectory_raw): ~50 us per reference instead of
+        # ~350 us for building and reading the message object.
         self._ref_sub = self.create_subscription(JointTrajectory, self.common.reference_topic,
-                                                 self._on_reference, common.REFERENCE_QOS)
+                                                 self._on_reference, common.REFERENCE_QOS,
+                                                 raw=True)
         self._state_sub = self.create_subscription(JointState, self.common.state_topic,
                                                    self._on_state, common.STATE_SUB_QOS,
                                                    raw=True)
@@ -310,9 +313,11 @@ class JointControllerNode(Node):
         return self._updater.values
 
     # ---- reference -----------------------------------------------------------------------
-    def _on_reference(self, msg: JointTrajectory) -> None:
+    def _on_reference(self, msg: bytes | JointTrajectory) -> None:
+        """A reference, serialized (the subscription is raw) or a message."""
         try:
-            seg = cv.read_trajectory(msg, JOINTS)
+            seg = cv.read_trajectory_raw(msg, JOINTS) if isinstance(msg, bytes) else \
+                cv.read_trajectory(msg, JOINTS)
         except cv.MessageError as exc:
             self.bad_references += 1
             self.last_error = f"reference refused: {exc}"
