@@ -317,9 +317,9 @@ class LegPlant:
                 return (vmax - emf) / res if (vmax - emf) / res < -imax else (-vmax - emf) / res
             i = (vc - emf) / res
             if i > imax:
-                return imax
+                return (-vmax - emf) / res if res * imax + emf < -vmax else imax
             if i < -imax:
-                return -imax
+                return (vmax - emf) / res if -res * imax + emf > vmax else -imax
             return i
 
         def deriv(q1: float, q2: float, w1: float, w2: float, lk0: bool, lk1: bool,
@@ -398,13 +398,22 @@ class LegPlant:
                 return i, res * i + emf, i != i_cmd
             i = (vmax - emf) / res if (vmax - emf) / res < -imax else (-vmax - emf) / res
             return i, res * i + emf, True
+        # Voltage mode: the command is clipped to +-vmax; the drive's current limit then lowers
+        # its output to hold +-imax, but never beyond +-vmax: past vmax + R imax of back-EMF
+        # (over-speed) it sits at the supply and the back-EMF current flows, as in torque mode.
         v = -vmax if cmd < -vmax else (vmax if cmd > vmax else cmd)
         sat = v != cmd
         i = (v - emf) / res
         if i > imax:
-            return imax, res * imax + emf, True
+            vi = res * imax + emf
+            if vi < -vmax:
+                return (-vmax - emf) / res, -vmax, True
+            return imax, (vi if vi < v else v), True
         if i < -imax:
-            return -imax, -res * imax + emf, True
+            vi = -res * imax + emf
+            if vi > vmax:
+                return (vmax - emf) / res, vmax, True
+            return -imax, (vi if vi > v else v), True
         return i, v, sat
 
     def _net(self, q1: float, q2: float, w1: float, w2: float

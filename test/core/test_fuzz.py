@@ -104,17 +104,21 @@ def _check_state(plant: LegPlant, safe: tuple[bool, bool]) -> None:
             assert s.current_A[j] == pytest.approx(-emf / m.resistance_ohm, rel=1e-12, abs=1e-12)
             assert not s.saturated[j]
             continue
-        vmax, imax = m.voltage_limit_V, m.current_limit_A
-        # The drive keeps the winding within its voltage and current limits -- unless back-EMF
-        # alone exceeds what it can oppose (over-speed, |emf| > vmax + R imax: above ~13 rad/s
-        # at the hip, ~37 rad/s at the knee; the gait peaks at 3.3 / 6.6 rad/s). There the
-        # voltage-mode model reports a voltage beyond the supply
+        vmax, imax, res = m.voltage_limit_V, m.current_limit_A, m.resistance_ohm
+        # The winding voltage never leaves the drive's range, in either mode.
+        assert abs(s.voltage_V[j]) <= vmax * (1 + 1e-12), (j, s.voltage_V, emf)
+        # The current stays within the limit -- unless back-EMF alone exceeds what the drive
+        # can oppose (over-speed, |emf| > vmax + R imax: above ~13 rad/s at the hip, ~37 rad/s
+        # at the knee; the gait peaks at 3.3 / 6.6 rad/s). There the drive sits at the supply
+        # rail that opposes the back-EMF and the back-EMF current flows, in both modes
         # (test_voltage_mode_over_speed_stays_within_the_voltage_limit below).
-        if abs(emf) <= vmax + m.resistance_ohm * imax:
-            assert abs(s.voltage_V[j]) <= vmax * (1 + 1e-12), (j, s.voltage_V)
+        if abs(emf) <= vmax + res * imax:
             assert abs(s.current_A[j]) <= imax * (1 + 1e-12), (j, s.current_A, emf)
-        elif plant.mode is DriveMode.TORQUE:
-            assert abs(s.voltage_V[j]) <= vmax * (1 + 1e-12), (j, s.voltage_V)
+        elif abs(emf) > (vmax + res * imax) * (1 + 1e-9):
+            rail = math.copysign(vmax, emf)
+            assert s.voltage_V[j] == pytest.approx(rail, rel=1e-12), (j, s.voltage_V, emf)
+            assert s.current_A[j] == pytest.approx((rail - emf) / res, rel=1e-12), (j, s.current_A)
+            assert s.saturated[j]
 
 
 @FUZZ
@@ -706,15 +710,36 @@ def test_controller_non_finite_reference_does_not_escape_the_limits(index) -> No
     assert math.isfinite(after.u)  # and one NaN must not poison every later step
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "BUG core/plant.py LegPlant._motor, voltage mode: above the speed where back-EMF exceeds "
-    "vmax + R imax (hip ~13 rad/s), the current is clamped to the limit and the reported "
-    "winding voltage R imax + emf exceeds the drive's voltage limit (38.8 V > 34.2 V at "
-    "14 rad/s), whatever the command; torque mode at the same speed reports v = 34.2 V and "
-    "the back-EMF current (-36.7 A). The two modes disagree and /motor_states voltage (and "
-    "the energy metrics) are then not physical."))
-def test_voltage_mode_over_speed_stays_within_the_voltage_limit() -> None:
-    p = LegPlant(mode=DriveMode.VOLTAGE, seed=0)
-    p.reset((0.5, 0.0), (15.0, 0.0))
-    s = p.step([-1e9, 0.0])
-    assert abs(s.voltage_V[0]) <= DEFAULT_MOTORS[0].voltage_limit_V * (1 + 1e-12), s.voltage_V
+@pytest.mark.parametrize("joint, speed", [(0, 15.0), (0, -15.0), (1, 45.0), (1, -45.0)])
+@pytest.mark.parametrize("cmd", [-1e9, -34.2, 0.0, 34.2, 1e9])
+def test_voltage_mode_over_speed_stays_within_the_voltage_limit(joint, speed, cmd) -> None:
+    """Regression: in voltage mode above the speed where back-EMF exceeds vmax + R imax (hip
+    ~13 rad/s, knee ~37 rad/s) the current was clamped to the limit and the reported winding
+    voltage R imax + emf exceeded the drive's limit (38.8 V > 34.2 V at 14 rad/s), while torque
+    mode reported the supply and the back-EMF current. Now both modes agree: the drive sits at
+    the rail opposing the back-EMF and the back-EMF current flows (it cannot be limited)."""
+    m = DEFAULT_MOTORS[joint]
+    vmax, res, imax = m.voltage_limit_V, m.resistance_ohm, m.current_limit_A
+    q0 = [0.5, -1.2]
+    dq0 = [0.0, 0.0]
+    dq0[joint] = speed
+    states = []
+    for mode in (DriveMode.VOLTAGE, DriveMode.TORQUE):
+        p = LegPlant(mode=mode, dt_s=0.001, seed=0)
+        p.reset(q0, dq0)
+        c = [0.0, 0.0]
+        c[joint] = cmd
+        # the other joint shorted (0 V in both modes), so only this joint's drive differs
+        states.append(p.step(c, safe=[j != joint for j in (0, 1)]))
+    sv, st_ = states
+    emf = m.back_emf_Vs * m.gear_ratio * sv.dq_rad_s[joint]
+    assert abs(emf) > vmax + res * imax            # still over-speed after the period
+    rail = math.copysign(vmax, emf)
+    assert abs(sv.voltage_V[joint]) <= vmax, sv.voltage_V
+    assert sv.voltage_V[joint] == rail
+    assert sv.current_A[joint] == pytest.approx((rail - emf) / res, rel=1e-12)
+    assert abs(sv.current_A[joint]) > imax and sv.saturated[joint]
+    # the same physics as the torque-mode drive, whatever either command
+    np.testing.assert_array_equal(sv.dq_rad_s, st_.dq_rad_s)
+    np.testing.assert_array_equal(sv.current_A, st_.current_A)
+    assert sv.voltage_V[joint] == pytest.approx(st_.voltage_V[joint], rel=1e-12)
