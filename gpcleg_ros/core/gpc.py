@@ -120,11 +120,50 @@ def _shift_remainder(full: np.ndarray, head: np.ndarray, den: np.ndarray, j: int
     diff[: len(full)] += full
     diff[: len(prod)] -= prod
     scale = max(np.abs(full).max(), np.abs(prod).max(), 1e-300)
-    if np.any(np.abs(diff[:j]) > 1e-9 * scale):
+    # A non-finite scale is an overflow, not a precision loss: the caller checks that the
+    # predictors are finite and refuses the model with its values (_overflow_error).
+    if math.isfinite(scale) and np.any(np.abs(diff[:j]) > 1e-9 * scale):
         raise ValueError("model is numerically ill-conditioned for this sample time (the "
                          "Diophantine recursion lost precision): check the model's a, b, c")
     rem = diff[j:]
     return rem if len(rem) else np.zeros(1)
+
+
+def _pow10(x: float) -> str:
+    """``10^x`` for a message: whole powers below a million, else 3 digits."""
+    return f"10^{x:.0f}" if abs(x) < 1e6 else f"10^({x:.3g})"
+
+
+def _overflow_error(model: SisoModel, params: GpcParams, what: str) -> ValueError:
+    """The refusal of a valid model whose predictions overflow at this sample time (built,
+    not raised): names the model's a, b, c, what is not finite and why."""
+    a, b, c = model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm
+    ts, n2 = params.sample_time_s, params.n2
+    why = []
+    # the unstable pole of a s^2 + b s + c (c < 0), 1/s, in a form that neither cancels nor
+    # overflows: s = -2c / (b + sqrt(b^2 - 4ac)); its growth in powers of 10 per sample
+    s_max = (-2.0 * c / (b + math.hypot(b, 2.0 * math.sqrt(a) * math.sqrt(-c)))
+             if c < 0.0 else 0.0)
+    decades = s_max * ts / math.log(10.0)
+    if decades * n2 > 30.0:  # a growth that matters (False for NaN)
+        why.append(f"its unstable pole s = {s_max:.3g} 1/s grows x{_pow10(decades)} per sample, "
+                   f"x{_pow10(decades * n2)} over n2 = {n2} samples of {ts!r} s (floats end at "
+                   "1e308): |stiffness_Nm| / inertia_kgm2 is far too large")
+    gain = ts / a * ts * n2 * n2 / 2.0  # double-integrator response to 1 N m over n2 samples
+    if gain > 1e150:
+        why.append(f"the response to 1 N m, about sample_time_s^2 n2^2 / (2 inertia_kgm2) = "
+                   f"{gain:.3g} rad, squared in G^T G, is beyond float range: inertia_kgm2 is "
+                   "far too small")
+    if b / a * ts > 1e100:
+        why.append(f"damping_Nms / inertia_kgm2 = {b / a:.3g} 1/s is far too large for the "
+                   "matrix exponential at this sample time")
+    if not why:
+        why.append("the coefficients are too extreme for floating-point arithmetic at this "
+                   "sample time and horizon")
+    return ValueError(
+        f"model.inertia_kgm2 = {a!r}, model.damping_Nms = {b!r}, model.stiffness_Nm = {c!r}: "
+        f"model is numerically ill-conditioned for this sample time: {what} is not finite "
+        f"({'; '.join(why)}); check the identified model, or shorten n2 or sample_time_s")
 
 
 @dataclass(frozen=True)
@@ -185,15 +224,32 @@ class GpcDesign:
 
     @classmethod
     def build(cls, model: SisoModel, params: GpcParams) -> GpcDesign:
-        """Design from a SISO model; raises ValueError on an invalid model or parameters."""
+        """Design from a SISO model; raises ValueError on an invalid model or parameters.
+
+        A valid model whose predictions overflow at this sample time and horizon (e.g. a tiny
+        inertia a against c < 0) is refused naming the model's a, b, c; an ill-conditioned
+        ``G^T G + lambda I`` naming it, its condition number, lambda and nu.
+        """
         params.validate()
         model.validate()
+        # Overflow / invalid values are expected from extreme models: every result below is
+        # checked for finiteness and refused by name, so numpy's warnings would only be noise.
+        with np.errstate(over="ignore", invalid="ignore"):
+            return cls._build(model, params)
+
+    @classmethod
+    def _build(cls, model: SisoModel, params: GpcParams) -> GpcDesign:
         carima = discretize_zoh(model, params.sample_time_s)
+        if not (np.all(np.isfinite(carima.a)) and np.all(np.isfinite(carima.b))):
+            raise _overflow_error(model, params, "the ZOH-discretised model")
         t_poly = np.array([1.0])
         for p in params.t_filter:
             t_poly = np.convolve(t_poly, [1.0, -p])
         a_tilde = np.convolve(carima.a, [1.0, -1.0])
         step = _series_divide(np.convolve(carima.b, [1.0]), a_tilde, params.n2)
+        if not np.all(np.isfinite(step)):
+            raise _overflow_error(model, params, f"the step response over n2 = {params.n2} "
+                                  "samples (the matrix G)")
         rows = params.n2 - params.n1 + 1
         f_list, g_list = [], []
         for j in range(params.n1, params.n2 + 1):
@@ -204,22 +260,35 @@ class GpcDesign:
             g_list.append(_shift_remainder(eb, gp_j, t_poly, j))
         f_polys = _stack(f_list)
         gamma_polys = _stack(g_list)
+        if not (np.all(np.isfinite(f_polys)) and np.all(np.isfinite(gamma_polys))):
+            raise _overflow_error(model, params, "the predictor polynomials F_j, Gamma_j")
         g_matrix = np.zeros((rows, params.nu))
         for r, j in enumerate(range(params.n1, params.n2 + 1)):
             for col in range(params.nu):
                 if j - 1 - col >= 0:
                     g_matrix[r, col] = step[j - 1 - col]
         h = g_matrix.T @ g_matrix + params.lambda_ * np.eye(params.nu)
-        cond = np.linalg.cond(h)
-        if not np.isfinite(cond) or cond > 1e14:
+        if not np.all(np.isfinite(h)):
+            raise _overflow_error(model, params, "G^T G + lambda I")
+        try:
+            cond = float(np.linalg.cond(h))
+        except np.linalg.LinAlgError as exc:  # not expected once h is finite
+            cond, detail = math.inf, f"; {exc}"
+        else:
+            detail = ""
+        if not math.isfinite(cond) or cond > 1e14:
             raise ValueError(
-                f"GPC design is ill-conditioned (cond(G^T G + lambda I) = {cond:.3g}): "
+                f"GPC design is ill-conditioned (cond(G^T G + lambda I) = {cond:.3g} > 1e14 "
+                f"with lambda = {params.lambda_!r}, nu = {params.nu}{detail}): "
                 "increase lambda or reduce nu"
             )
         k = np.linalg.solve(h, g_matrix.T)[0]
+        sy, su = k @ f_polys, k @ gamma_polys
+        if not (np.all(np.isfinite(k)) and np.all(np.isfinite(sy)) and np.all(np.isfinite(su))):
+            raise _overflow_error(model, params, "the control law (k, sy, su)")
         design = cls(model, params, carima, t_poly, g_matrix, k, f_polys, gamma_polys)
-        object.__setattr__(design, "sy", k @ f_polys)
-        object.__setattr__(design, "su", k @ gamma_polys)
+        object.__setattr__(design, "sy", sy)
+        object.__setattr__(design, "su", su)
         return design
 
     def rst(self) -> tuple[np.ndarray, float, float]:

@@ -182,9 +182,11 @@ def corrupted(draw, good: dict, bad: dict):
 
 
 # The model box is wide around the paper's models (a 0.06..1.1, b 0.4..1.8, c 1.7..21),
-# open-loop unstable ones included (c < 0).
+# open-loop unstable ones included (c < 0), and near-singular inertias (a down to 1e-12,
+# whose predictions can overflow: refused by name, test_extreme_model_refusal_names_the_model).
 gpc_cases = corrupted(
-    good={"a": st.floats(1e-2, 1e2), "b": st.floats(0.0, 1e3), "c": st.floats(-1e3, 1e3),
+    good={"a": st.one_of(st.floats(1e-2, 1e2), st.floats(1e-12, 1e-4)),
+          "b": st.floats(0.0, 1e3), "c": st.floats(-1e3, 1e3),
           "ts": st.floats(1e-4, 0.05), "n1": st.integers(1, 3), "n2": st.integers(3, 40),
           "nu": st.integers(1, 3), "lam": st.one_of(st.just(0.0), st.floats(1e-9, 10.0)),
           "t_filter": st.lists(st.floats(0.0, 0.99), max_size=3), "ki": st.floats(0.0, 1e4),
@@ -622,14 +624,22 @@ def test_strongly_unstable_model_is_refused_by_name_or_designed(model, ts, n2) -
     _design_or_refusal(model, ts, n2)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "BUG core/gpc.py GpcDesign.build: with a = 1e-6 (c = -20, 10 ms, N2 = 22) the step "
-    "response overflows and np.linalg.cond raises LinAlgError('SVD did not converge'): a "
-    "ValueError, but its text names neither the model nor the rule (the node wraps it as "
-    "\"'model/GPC design' = {...}\", so the node's refusal does name the values). Fix: "
-    "check that the step response / G is finite and refuse with 'model ... ill-conditioned'."))
-def test_extreme_model_refusal_names_the_model() -> None:
-    _design_or_refusal(SisoModel(1e-6, 0.0, -20.0), 0.01, 22)
+@pytest.mark.parametrize("a", [1e-6, 1e-9])
+def test_extreme_model_refusal_names_the_model(a: float) -> None:
+    """Regression: with a = 1e-6 (c = -20, 10 ms, N2 = 22) the step response overflowed and
+    np.linalg.cond raised LinAlgError('SVD did not converge'), whose text named neither the
+    model nor the rule; a = 1e-9 overflows already in the ZOH discretisation. Now a plain
+    ValueError names the model's a (and b, c) and says why."""
+    model = SisoModel(a, 0.0, -20.0)
+    params = GpcParams(sample_time_s=0.01, n2=22, nu=1, lambda_=0.0, u_min=-1.0, u_max=1.0)
+    with pytest.raises(ValueError) as exc:
+        GpcIController(model, params)
+    assert not isinstance(exc.value, np.linalg.LinAlgError)
+    text = str(exc.value)
+    assert f"model.inertia_kgm2 = {a!r}" in text, text
+    assert "model.stiffness_Nm = -20.0" in text and "ill-conditioned" in text, text
+    assert _GPC_NAMES.search(text), text
+    _design_or_refusal(model, 0.01, 22)  # and the fuzzers' helper accepts the refusal
 
 
 @pytest.mark.parametrize("key", ["model_inertia_kgm2", "feedforward_phi"])

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import re
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -217,3 +219,44 @@ def test_extreme_models_design_or_refuse_with_value_error() -> None:
     assert np.all(np.isfinite(ctl.design.k)) and np.all(np.isfinite(ctl.design.sy))
     with pytest.raises(ValueError, match="ill-conditioned"):
         GpcIController(SisoModel(1.103, 1.79, -1e6), PAPER_GPC["hip"][1])
+
+
+@pytest.mark.parametrize("model, where, why", [
+    # unstable pole sqrt(-c/a) = 4.5e3 1/s: x10^19 per 10 ms sample, the step response overflows
+    (SisoModel(1e-6, 0.0, -20.0), "step response", r"\|stiffness_Nm\| / inertia_kgm2 is far too large"),
+    # the same pole at a = 1e-9 overflows already in the ZOH discretisation (expm)
+    (SisoModel(1e-9, 0.0, -20.0), "ZOH-discretised model", r"\|stiffness_Nm\| / inertia_kgm2"),
+    # stable but a gain Ts^2 / a ~ 1e296: G is finite, G^T G is not
+    (SisoModel(1e-300, 0.0, 0.0), r"G\^T G \+ lambda I", "inertia_kgm2 is far too small"),
+    # a reasonable a with an absurd negative stiffness
+    (SisoModel(1.0, 0.0, -1e8), "step response", r"\|stiffness_Nm\| / inertia_kgm2"),
+], ids=["a=1e-6", "a=1e-9 (ZOH)", "a=1e-300 (G^T G)", "c=-1e8"])
+def test_overflowing_model_is_refused_naming_the_model(model: SisoModel, where: str, why: str) -> None:
+    """Regression: these raised numpy's LinAlgError('SVD did not converge') (or, for the
+    1e-300 gain, blamed lambda and nu) with RuntimeWarnings on the way. Now: a plain
+    ValueError naming the model's a, b, c, what overflowed and which ratio is wrong, and no
+    warning."""
+    params = replace(PAPER_GPC["hip"][1], nu=1, lambda_=0.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")                  # no RuntimeWarning escapes the design
+        with pytest.raises(ValueError) as exc:
+            GpcDesign.build(model, params)
+    assert not isinstance(exc.value, np.linalg.LinAlgError)
+    text = str(exc.value)
+    assert text.startswith(f"model.inertia_kgm2 = {model.inertia_kgm2!r}, model.damping_Nms = "
+                           f"{model.damping_Nms!r}, model.stiffness_Nm = {model.stiffness_Nm!r}: "
+                           "model is numerically ill-conditioned for this sample time"), text
+    assert re.search(where + ".* is not finite", text), text
+    assert re.search(why, text), text
+
+
+def test_ill_conditioned_design_names_the_matrix_its_condition_number_and_the_tuning() -> None:
+    params = PAPER_GPC["hip"][1]
+    with pytest.raises(ValueError) as exc:
+        GpcDesign.build(SisoModel(1.103, 1.79, -1e6), params)
+    m = re.search(r"cond\(G\^T G \+ lambda I\) = (\S+) > 1e14 with lambda = (\S+), nu = (\d+)\)",
+                  str(exc.value))
+    assert m, str(exc.value)
+    assert float(m.group(1)) > 1e14
+    assert float(m.group(2)) == params.lambda_ and int(m.group(3)) == params.nu
+    assert "increase lambda or reduce nu" in str(exc.value)
