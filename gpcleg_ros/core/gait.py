@@ -254,13 +254,74 @@ class GaitReference:
         return self.sample(t_s + dt_s * np.arange(1, n + 1))[0]
 
 
-def hermite_resample(t_points: np.ndarray, q_points: np.ndarray, dq_points: np.ndarray,
-                     t_query: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cubic Hermite interpolation of trajectory points onto query times.
+class HermiteSpline:
+    """Cubic Hermite interpolation through trajectory points (positions and velocities).
 
     The same interpolation joint_trajectory_controller uses between points that carry positions
     and velocities: on [t_i, t_i+1] the unique cubic matching q and dq at both ends. Outside
-    [t_points[0], t_points[-1]] the first / last position is held (no extrapolation).
+    [t_points[0], t_points[-1]] the first / last position is held (no extrapolation). The
+    points are validated and the interval polynomials computed once, so evaluating many small
+    batches of query times costs little more than one large batch.
+
+    Args:
+        t_points: (m,) strictly increasing point times, s (m >= 1).
+        q_points: (m, j) positions at the points (j joints; (m,) is treated as one joint).
+        dq_points: (m, j) velocities at the points, same shape as q_points.
+
+    Raises:
+        ValueError: shapes disagree, non-finite values, or times not strictly increasing.
+    """
+
+    def __init__(self, t_points: np.ndarray, q_points: np.ndarray, dq_points: np.ndarray) -> None:
+        t = np.asarray(t_points, dtype=float)
+        q = np.asarray(q_points, dtype=float)
+        dq = np.asarray(dq_points, dtype=float)
+        if q.ndim == 1:
+            q, dq = q[:, None], dq.reshape(-1, 1)
+        if t.ndim != 1 or t.size < 1 or q.shape[0] != t.size or q.shape != dq.shape:
+            raise ValueError(f"hermite_resample: t_points {t.shape}, q_points {q.shape}, "
+                             f"dq_points {dq.shape}: need (m,), (m, j), (m, j) with m >= 1")
+        for name, arr in (("t_points", t), ("q_points", q), ("dq_points", dq)):
+            if not np.isfinite(arr).all():
+                raise ValueError(f"hermite_resample: {name} contains non-finite values")
+        h = np.diff(t)
+        if (h <= 0.0).any():
+            raise ValueError("hermite_resample: t_points must be strictly increasing")
+        self.t = t
+        self._q0 = q[:1]
+        self._h = h
+        if t.size > 1:
+            # Each interval's cubic in powers of s in [0, 1] (evaluated in Horner form):
+            # q_i + s h dq_i + s^2 (3 dQ - 2 h dq_i - h dq_i+1) + s^3 (h dq_i + h dq_i+1 - 2 dQ),
+            # dQ = q_i+1 - q_i.
+            hd0 = h[:, None] * dq[:-1]
+            hd1 = h[:, None] * dq[1:]
+            dqq = q[1:] - q[:-1]
+            self._coef = np.stack([q[:-1], hd0, 3.0 * dqq - 2.0 * hd0 - hd1,
+                                   hd0 + hd1 - 2.0 * dqq], axis=1)   # (m-1, 4, j)
+
+    def __call__(self, t_query: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q: (n, j) interpolated positions at the (n,) query times (s; a scalar is n = 1);
+        held: (n,) bool, True where the query fell outside the points' time range and the end
+        position was held instead."""
+        t = self.t
+        tq = np.atleast_1d(np.asarray(t_query, dtype=float))
+        if not np.isfinite(tq).all():
+            raise ValueError("hermite_resample: t_query contains non-finite values")
+        held = (tq < t[0]) | (tq > t[-1])
+        if t.size == 1:
+            return np.repeat(self._q0, tq.size, axis=0), held
+        tc = np.clip(tq, t[0], t[-1])
+        i = np.searchsorted(t, tc, side="right") - 1
+        np.clip(i, 0, t.size - 2, out=i)
+        s = ((tc - t[i]) / self._h[i])[:, None]
+        c = self._coef[i]                                            # (n, 4, j)
+        return c[:, 0] + s * (c[:, 1] + s * (c[:, 2] + s * c[:, 3])), held
+
+
+def hermite_resample(t_points: np.ndarray, q_points: np.ndarray, dq_points: np.ndarray,
+                     t_query: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cubic Hermite interpolation of trajectory points onto query times (HermiteSpline).
 
     Args:
         t_points: (m,) strictly increasing point times, s (m >= 1).
@@ -276,32 +337,4 @@ def hermite_resample(t_points: np.ndarray, q_points: np.ndarray, dq_points: np.n
     Raises:
         ValueError: shapes disagree, non-finite values, or times not strictly increasing.
     """
-    t = np.asarray(t_points, dtype=float)
-    q = np.asarray(q_points, dtype=float)
-    dq = np.asarray(dq_points, dtype=float)
-    if q.ndim == 1:
-        q, dq = q[:, None], dq.reshape(-1, 1)
-    tq = np.atleast_1d(np.asarray(t_query, dtype=float))
-    if t.ndim != 1 or t.size < 1 or q.shape[0] != t.size or q.shape != dq.shape:
-        raise ValueError(f"hermite_resample: t_points {t.shape}, q_points {q.shape}, dq_points "
-                         f"{dq.shape}: need (m,), (m, j), (m, j) with m >= 1")
-    for name, arr in (("t_points", t), ("q_points", q), ("dq_points", dq), ("t_query", tq)):
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"hermite_resample: {name} contains non-finite values")
-    if t.size > 1 and np.any(np.diff(t) <= 0.0):
-        raise ValueError("hermite_resample: t_points must be strictly increasing")
-
-    held = (tq < t[0]) | (tq > t[-1])
-    if t.size == 1:
-        return np.repeat(q[:1], tq.size, axis=0), held
-    tc = np.clip(tq, t[0], t[-1])
-    i = np.clip(np.searchsorted(t, tc, side="right") - 1, 0, t.size - 2)
-    h = (t[i + 1] - t[i])[:, None]
-    s = ((tc - t[i]) / h[:, 0])[:, None]
-    # Cubic Hermite basis on the unit interval.
-    h00 = 2 * s**3 - 3 * s**2 + 1
-    h10 = s**3 - 2 * s**2 + s
-    h01 = -2 * s**3 + 3 * s**2
-    h11 = s**3 - s**2
-    out = h00 * q[i] + h10 * h * dq[i] + h01 * q[i + 1] + h11 * h * dq[i + 1]
-    return out, held
+    return HermiteSpline(t_points, q_points, dq_points)(t_query)

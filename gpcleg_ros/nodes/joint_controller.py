@@ -6,7 +6,7 @@ One node drives one joint. Per state on /joint_states (stamp t):
    skipped);
 2. take the reference w(t), w(t+Ts), ..., w(t+P Ts) (P = the controller's preview samples)
    from the latest /gait_reference, resampled onto the controller's own grid with cubic
-   Hermite interpolation (core ``gait.hermite_resample``);
+   Hermite interpolation (core ``gait.HermiteSpline``);
 3. ``u = controller.step(y, w, u_ff)`` (core JointController), optionally with the reference
    feedforward of the stage-1 model (GPC only);
 4. publish ``/<joint>/command`` (JointState, ``effort=[u]``) stamped t, the answered state's
@@ -62,7 +62,7 @@ from trajectory_msgs.msg import JointTrajectory
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, MotorParams,
                                       torque_to_voltage, voltage_mode_torque_limits)
-from gpcleg_ros.core.gait import hermite_resample
+from gpcleg_ros.core.gait import HermiteSpline
 from gpcleg_ros.core.gpc import ControlOutput, JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
@@ -170,11 +170,17 @@ class _Segment:
 
     seg: cv.ReferenceSegment
     t_s: np.ndarray          # (m,) point times relative to the node's epoch, s
+    spline: HermiteSpline    # through the points, on t_s
     start_ns: int = 0        # seg.start_ns / seg.end_ns as ints (the per-step coverage test)
     end_ns: int = 0
     k_first: int = 0         # first controller-grid index in the table
     table: np.ndarray | None = None  # (n, 2) w on grid k_first .. k_first + n - 1
+    filled: int = 0          # rows of the table resampled so far (filled on demand)
     grid_key: tuple[int, int] | None = None  # (offset_ns, ts_ns) the table was built for
+
+
+#: Reference table rows resampled at a time beyond what a step needs (JointControllerNode._fill).
+TABLE_CHUNK = 50
 
 
 class JointControllerNode(Node):
@@ -325,7 +331,8 @@ class JointControllerNode(Node):
         if self._epoch_ns is None:
             self._epoch_ns = seg.start_ns
         t_s = (seg.times_ns - self._epoch_ns).astype(np.float64) * 1e-9
-        new = _Segment(seg, t_s, seg.start_ns, seg.end_ns)
+        new = _Segment(seg, t_s, HermiteSpline(t_s, seg.positions, seg.velocities),
+                       seg.start_ns, seg.end_ns)
         if self._grid_offset_ns is not None:
             # Resample now, between steps, not in the first step that needs it (the same
             # table either way: it depends only on the segment and the grid).
@@ -339,18 +346,36 @@ class JointControllerNode(Node):
                 self._answer(stamp, y, dq)
 
     def _table(self, s: _Segment) -> None:
-        """Resample segment ``s`` onto every controller sample time it covers."""
+        """Lay out segment ``s``'s table on the controller grid (every sample time it covers)
+        and resample the rows the next steps need.
+
+        The rest is resampled on demand, ``TABLE_CHUNK`` rows at a time (``_fill``): a segment
+        is superseded by the next message long before its end, and resampling all of it at
+        once (~640 rows at 1 kHz, ~100-400 us) held up the executor every 100 ms, a missed
+        step each time with all nodes in one process."""
         off, ts = self._grid_offset_ns or 0, self._ts_ns
         k_first = -((-(s.seg.start_ns - off)) // ts)   # ceil
         k_last = (s.seg.end_ns - off) // ts            # floor
         s.k_first = k_first
         s.grid_key = (off, ts)
-        if k_last < k_first:
-            s.table = np.zeros((0, 2))
+        s.table = np.empty((max(0, k_last - k_first + 1), 2))
+        s.filled = 0
+        need = self.controller.preview_samples + 1
+        if self._last_stamp_ns is not None:
+            need += max(0, (self._last_stamp_ns - off) // ts - k_first)
+        self._fill(s, need)
+
+    def _fill(self, s: _Segment, rows: int) -> None:
+        """Resample the table of ``s`` up to at least ``rows`` rows (plus a chunk ahead)."""
+        assert s.table is not None and s.grid_key is not None
+        lo, hi = s.filled, min(s.table.shape[0], rows + TABLE_CHUNK)
+        if hi <= lo:
             return
-        q_ns = off + np.arange(k_first, k_last + 1, dtype=np.int64) * ts
+        off, ts = s.grid_key
+        q_ns = off + np.arange(s.k_first + lo, s.k_first + hi, dtype=np.int64) * ts
         tq = (q_ns - self._epoch_ns).astype(np.float64) * 1e-9
-        s.table, _ = hermite_resample(s.t_s, s.seg.positions, s.seg.velocities, tq)
+        s.table[lo:hi], _ = s.spline(tq)
+        s.filled = hi
 
     def _covering(self, stamp_ns: int) -> _Segment | None:
         """Newest segment whose table covers [stamp, stamp + P Ts] on the controller grid."""
@@ -373,13 +398,15 @@ class JointControllerNode(Node):
             if s.grid_key != (off, self._ts_ns):
                 self._table(s)
             i = (stamp_ns - off) // self._ts_ns - s.k_first
+            if i + n > s.filled:
+                self._fill(s, i + n)
             w = s.table[i:i + n]
             if w.shape[0] == n:
                 return w
         # Off-grid stamp (plant rate differs): resample this window directly.
         q_ns = stamp_ns + np.arange(n, dtype=np.int64) * self._ts_ns
         tq = (q_ns - self._epoch_ns).astype(np.float64) * 1e-9
-        w, _ = hermite_resample(s.t_s, s.seg.positions, s.seg.velocities, tq)
+        w, _ = s.spline(tq)
         return w
 
     def _held_window(self, stamp_ns: int, y: float) -> np.ndarray:
@@ -394,7 +421,7 @@ class JointControllerNode(Node):
         s = self._segments[-1]
         q_ns = stamp_ns + np.arange(n, dtype=np.int64) * self._ts_ns
         tq = (q_ns - self._epoch_ns).astype(np.float64) * 1e-9
-        w, _ = hermite_resample(s.t_s, s.seg.positions, s.seg.velocities, tq)
+        w, _ = s.spline(tq)
         return w
 
     # ---- state -> command ----------------------------------------------------------------
