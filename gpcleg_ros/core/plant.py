@@ -92,14 +92,77 @@ class PlantState:
     at_limit: np.ndarray
 
 
+#: float64 and bool dtypes and the (2,) shape of the fast paths of :meth:`LegPlant.step`.
+_F64 = np.dtype(np.float64)
+_BOOL = np.dtype(np.bool_)
+_PAIR = (2,)
+
+
+def _real_number(name: str, x: object) -> float:
+    """``float(x)`` for a real number (int, float, numpy integer or floating or a 0-d array of
+    one, not bool); else PlantError naming ``name``. Strings, bytes, None, booleans and arrays
+    of other shapes are refused."""
+    if isinstance(x, np.ndarray) and x.shape == () and x.dtype.kind in "fiu":
+        return float(x)
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, numbers.Real):
+        raise PlantError(f"{name} = {x!r}: must be a real number, not {type(x).__name__}")
+    return float(x)
+
+
+def _real_pair(name: str, x: object) -> tuple[float, float]:
+    """Two real numbers (hip, knee) from a (2,) numeric ndarray or a length-2 sequence of real
+    numbers, as floats (not checked for finiteness); else PlantError naming ``name``.
+
+    Refused: None, scalars, str / bytes (a sequence of characters is not a pair of numbers:
+    "12" is not [1, 2]), mappings and sets, other shapes, non-numeric or boolean elements.
+    """
+    if isinstance(x, np.ndarray):
+        if x.shape != _PAIR:
+            raise PlantError(f"{name} = {x!r}: must be 2 numbers (hip, knee), got an array of "
+                             f"shape {x.shape}")
+        if x.dtype.kind in "fiu":
+            v0, v1 = x.tolist()
+            return float(v0), float(v1)
+        if x.dtype.kind != "O":
+            raise PlantError(f"{name} = {x!r}: must be 2 real numbers (hip, knee), got dtype "
+                             f"{x.dtype}")
+    elif (isinstance(x, (str, bytes, bytearray, memoryview))
+          or not isinstance(x, Sequence)):
+        raise PlantError(f"{name} = {x!r}: must be 2 numbers (hip, knee), not "
+                         f"{type(x).__name__}")
+    elif len(x) != 2:
+        raise PlantError(f"{name} = {x!r}: must be 2 numbers (hip, knee), got {len(x)}")
+    return _real_number(f"{name}[{JOINTS[0]}]", x[0]), _real_number(f"{name}[{JOINTS[1]}]", x[1])
+
+
 def _finite_pair(name: str, x: Sequence[float] | np.ndarray) -> tuple[float, float]:
-    a = np.asarray(x, dtype=float).reshape(-1)
-    if a.size != 2:
-        raise PlantError(f"{name} = {x!r}: must hold 2 values (hip, knee)")
+    """:func:`_real_pair`, each value also finite."""
+    a = _real_pair(name, x)
     for j in range(2):
         if not math.isfinite(a[j]):
             raise PlantError(f"{name}[{JOINTS[j]}] = {a[j]!r}: must be finite")
-    return float(a[0]), float(a[1])
+    return a
+
+
+def _safe_flag(name: str, x: object) -> bool:
+    """A safe flag: bool, numpy bool or the integer 0 / 1; else PlantError naming ``name``."""
+    if isinstance(x, (bool, np.bool_)):
+        return bool(x)
+    if isinstance(x, numbers.Integral) and x in (0, 1):
+        return bool(x)
+    raise PlantError(f"{name} = {x!r}: must be a boolean (or 0 / 1), not {type(x).__name__}")
+
+
+def _safe_pair(safe: object) -> tuple[bool, bool]:
+    """The ``safe`` argument of :meth:`LegPlant.step` as two bools (hip, knee)."""
+    if isinstance(safe, np.ndarray):
+        ok = safe.shape == _PAIR and safe.dtype.kind in "biuO"
+    else:
+        ok = (isinstance(safe, Sequence) and len(safe) == 2
+              and not isinstance(safe, (str, bytes, bytearray, memoryview)))
+    if not ok:
+        raise PlantError(f"safe = {safe!r}: must be 2 booleans (hip, knee) or None")
+    return _safe_flag(f"safe[{JOINTS[0]}]", safe[0]), _safe_flag(f"safe[{JOINTS[1]}]", safe[1])
 
 
 class LegPlant:
@@ -126,7 +189,11 @@ class LegPlant:
             self.mode = DriveMode(mode)
         except ValueError:
             raise PlantError(f"mode = {mode!r}: must be 'torque' or 'voltage'") from None
-        lim = np.asarray(joint_limits_rad, dtype=float)
+        lim = np.asarray(joint_limits_rad)
+        if lim.dtype.kind not in "fiu":
+            raise PlantError(f"joint_limits_rad = {joint_limits_rad!r}: must be numbers, rad "
+                             f"(got dtype {lim.dtype})")
+        lim = lim.astype(float)
         if lim.shape != (2, 2) or np.any(np.isnan(lim)) or np.any(lim[:, 0] >= lim[:, 1]):
             raise PlantError(f"joint_limits_rad = {joint_limits_rad!r}: must be (2, 2) "
                              "[[hip_min, hip_max], [knee_min, knee_max]] with min < max")
@@ -185,8 +252,9 @@ class LegPlant:
         """
         q1, q2 = _finite_pair("q0_rad", q0_rad)
         w1, w2 = _finite_pair("dq0_rad_s", dq0_rad_s)
-        if not math.isfinite(time_s):
-            raise PlantError(f"time_s = {time_s!r}: must be finite")
+        if (isinstance(time_s, bool) or not isinstance(time_s, numbers.Real)
+                or not math.isfinite(time_s)):
+            raise PlantError(f"time_s = {time_s!r}: must be a finite number, s")
         for j, qj in enumerate((q1, q2)):
             if not (self._lo[j] <= qj <= self._hi[j]):
                 raise PlantError(f"q0_rad[{JOINTS[j]}] = {qj!r}: must lie within the joint limits "
@@ -205,27 +273,40 @@ class LegPlant:
              safe: np.ndarray | Sequence[bool] | None = None) -> PlantState:
         """Advance one control period dt_s with ``command`` held (ZOH); return the new state.
 
-        command (2,): joint torque N m (TORQUE mode) or winding voltage V (VOLTAGE mode).
+        command (2,): joint torque N m (TORQUE mode) or winding voltage V (VOLTAGE mode): a
+        numeric (2,) ndarray or a length-2 sequence of real numbers.
         safe (2,) bool or None: True puts that joint's drive at 0 V (shorted windings).
-        Raises PlantError (a ValueError) for a non-finite command, naming the joint and value.
+        Raises PlantError (a ValueError) naming the argument, and changes nothing, for a
+        non-finite command, a malformed one (None, str or bytes, another length or shape,
+        non-numeric or boolean values) or a malformed ``safe`` (not 2 booleans or 0 / 1).
         """
-        try:
-            c0, c1 = float(command[0]), float(command[1])
-            n_cmd = len(command)
-        except (TypeError, IndexError, ValueError):
-            raise PlantError(f"command = {command!r}: must be 2 numbers (hip, knee)") from None
-        if n_cmd != 2:
-            raise PlantError(f"command = {command!r}: must be 2 numbers (hip, knee)")
+        # Fast path for the normal inputs (a float64 (2,) array, a list or tuple of 2 floats);
+        # anything else goes through _real_pair, which accepts other real numbers and refuses
+        # the rest (str, bytes, None, other shapes, booleans) by name.
+        tc = type(command)
+        if tc is np.ndarray and command.dtype is _F64 and command.shape == _PAIR:
+            c0, c1 = command.tolist()
+        elif (tc is list or tc is tuple) and len(command) == 2:
+            c0, c1 = command
+            if type(c0) is not float or type(c1) is not float:
+                c0, c1 = _real_pair("command", command)
+        else:
+            c0, c1 = _real_pair("command", command)
         if not math.isfinite(c0):
             raise PlantError(f"command[hip] = {c0!r}: must be finite")
         if not math.isfinite(c1):
             raise PlantError(f"command[knee] = {c1!r}: must be finite")
         if safe is None:
             self._safe = (False, False)
+        elif (type(safe) is list or type(safe) is tuple) and len(safe) == 2:
+            s0, s1 = safe
+            self._safe = ((s0, s1) if type(s0) is bool and type(s1) is bool
+                          else _safe_pair(safe))
+        elif type(safe) is np.ndarray and safe.dtype is _BOOL and safe.shape == _PAIR:
+            s0, s1 = safe.tolist()
+            self._safe = (s0, s1)
         else:
-            if len(safe) != 2:
-                raise PlantError(f"safe = {safe!r}: must be 2 booleans (hip, knee) or None")
-            self._safe = (bool(safe[0]), bool(safe[1]))
+            self._safe = _safe_pair(safe)
         self._cmd = (c0, c1)
 
         q, w = self._q, self._w

@@ -141,6 +141,10 @@ bad_commands = st.one_of(
     st.lists(st.floats(-50, 50), min_size=0, max_size=1),
     st.lists(st.floats(-50, 50), min_size=3, max_size=5),
     st.sampled_from([None, 1.0, object(), ["a", "b"], np.ones((1, 2)), np.ones((2, 2))]),
+    # non-numeric input that float() or indexing used to turn into two numbers
+    st.sampled_from(["12", b"12", bytearray(b"12"), ["1", "2"], np.array(["1", "2"]),
+                     {0: 1.0, 1: 2.0}, [True, False], np.array([True, False]), np.ones((2, 1)),
+                     [1.0, None], (1.0, "2"), [np.ones(1), 1.0]]),
 )
 
 

@@ -255,3 +255,96 @@ def test_deterministic_with_seed_and_reset() -> None:
     np.testing.assert_array_equal(run(p), a)
     # measure() is one reading per period: repeated calls agree
     assert p.measure() is p.measure()
+
+
+# ---------------------------------------------------------------- input types (regressions)
+# Before: float() and indexing turned some non-numeric input into two numbers ("12" -> [1, 2],
+# b"12" -> [49, 50], ["1", "2"] -> [1, 2], a dict, booleans) and bool() any safe flag ("ab",
+# 0.5); each must be refused by name, leaving the plant as it was.
+_BAD_COMMANDS = {
+    "str": "12", "bytes": b"12", "bytearray": bytearray(b"12"), "str list": ["1", "2"],
+    "str array": np.array(["1", "2"]), "dict": {0: 1.0, 1: 2.0}, "bool list": [True, False],
+    "bool array": np.array([True, False]), "None": None, "scalar": 3.0,
+    "(2, 1) array": np.ones((2, 1)), "(1, 2) array": np.ones((1, 2)), "3 values": [1.0, 2.0, 3.0],
+    "None element": [1.0, None], "complex": [1j, 0.0], "array element": [np.ones(2), 1.0],
+    "object array": np.array([1.0, "x"], dtype=object),
+}
+
+
+def _twins(mode: DriveMode = DriveMode.TORQUE) -> tuple[LegPlant, LegPlant]:
+    a, b = (LegPlant(dt_s=0.001, mode=mode, q0_rad=(0.2, -0.3)) for _ in range(2))
+    for p in (a, b):
+        p.step([3.0, -1.0])
+    return a, b
+
+
+def _assert_same_next_period(a: LegPlant, b: LegPlant) -> None:
+    sa, sb = a.step([1.0, -0.5]), b.step([1.0, -0.5])
+    for name in ("q_rad", "dq_rad_s", "effort_Nm", "voltage_V", "current_A"):
+        np.testing.assert_array_equal(getattr(sa, name), getattr(sb, name))
+
+
+@pytest.mark.parametrize("bad", list(_BAD_COMMANDS.values()), ids=list(_BAD_COMMANDS))
+def test_rejects_non_numeric_command_by_name(bad) -> None:
+    a, b = _twins()
+    before, t_before = a.state, a.time_s
+    with pytest.raises(PlantError, match=r"^command(\[(hip|knee)\])? = ") as exc:
+        a.step(bad)
+    assert isinstance(exc.value, ValueError)
+    assert a.state is before and a.time_s == t_before
+    _assert_same_next_period(a, b)
+
+
+@pytest.mark.parametrize("bad", ["ab", "10", b"\x00\x01", [None, "x"], np.array([0.5, 2.0]),
+                                 [2, 0], [0.0, 1.0], [True], (True, False, True), {0: True},
+                                 np.array([[True, False]]), 1])
+def test_rejects_malformed_safe_by_name(bad) -> None:
+    a, b = _twins()
+    before = a.state
+    with pytest.raises(PlantError, match=r"^safe(\[(hip|knee)\])? = "):
+        a.step([0.0, 0.0], safe=bad)
+    assert a.state is before
+    _assert_same_next_period(a, b)
+
+
+@pytest.mark.parametrize("mode", [DriveMode.TORQUE, DriveMode.VOLTAGE])
+def test_accepts_every_numeric_command_form_identically(mode: DriveMode) -> None:
+    """Float64 arrays, lists and tuples (the fast path) and the other real-number forms all
+    give the same period, bit for bit."""
+    import array
+    import collections
+
+    forms = [np.array([2.0, -1.0]), [2.0, -1.0], (2.0, -1.0), np.array([2, -1]),
+             np.array([2.0, -1.0], dtype=np.float32), np.array([2.0, -1.0], dtype=">f8"),
+             np.array([2.0, 9.0, -1.0])[::2], [np.float64(2.0), -1], (2, -1),
+             [np.array(2.0), np.int8(-1)], array.array("d", [2.0, -1.0]),
+             collections.deque([2.0, -1.0]), np.array([2.0, -1], dtype=object)]
+    safes = [None, [False, False], (False, False), np.array([False, False]), [0, 0],
+             (np.False_, False)]
+    ref = None
+    for k, form in enumerate(forms):
+        p = LegPlant(dt_s=0.001, mode=mode, q0_rad=(0.2, -0.3))
+        s = p.step(form, safes[k % len(safes)])
+        got = np.concatenate([s.q_rad, s.dq_rad_s, s.voltage_V, s.current_A])
+        if ref is None:
+            ref = got
+        np.testing.assert_array_equal(got, ref, err_msg=repr(form))
+    # and a numeric safe form is honoured, not just accepted
+    p = LegPlant(dt_s=0.001, mode=mode, q0_rad=(0.2, -0.3))
+    assert p.step([2.0, -1.0], np.array([True, False])).voltage_V[0] == 0.0
+    assert p.step([2.0, -1.0], [0, 1]).voltage_V.tolist()[1] == 0.0
+
+
+def test_reset_and_constructor_refuse_non_numeric_input_by_name() -> None:
+    p = LegPlant(dt_s=0.01)
+    before = p.state
+    for args, name in [((["0.1", "0.2"],), r"q0_rad\[hip\]"), (("12",), "q0_rad"),
+                       (((0.0, 0.0), b"00"), "dq0_rad_s"), (((0.0, 0.0), (0.0, 0.0), "1"), "time_s"),
+                       (((0.0, 0.0), (0.0, 0.0), True), "time_s"), ((None,), "q0_rad")]:
+        with pytest.raises(PlantError, match=f"^{name}"):
+            p.reset(*args)
+        assert p.state is before
+    with pytest.raises(PlantError, match="q0_rad"):
+        LegPlant(q0_rad="00")
+    with pytest.raises(PlantError, match="joint_limits_rad"):
+        LegPlant(joint_limits_rad=[["-1", "1"], ["-1", "0"]])
