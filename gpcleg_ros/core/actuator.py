@@ -219,9 +219,15 @@ def _current_scalar(p: MotorParams, mode: DriveMode, command: float,
         saturated = v != command
         i = (v - emf) / res
         if i > i_max or i < -i_max:
-            # The drive's current limit overrides the voltage command (it lowers its output).
+            # The drive's current limit overrides the voltage command: it lowers its output
+            # to hold +-I_max, but never beyond +-V. Over-speed (back-EMF above V + R I_max)
+            # it sits at the supply limit that opposes the back-EMF and the larger current
+            # (+-V - emf)/R flows: it cannot be limited (as in TORQUE mode; core.plant).
             i = math.copysign(i_max, i)
             v = res * i + emf
+            if v > v_max or v < -v_max:
+                v = math.copysign(v_max, v)
+                i = (v - emf) / res
             saturated = True
         return i, v, saturated
     raise ValueError(f"mode = {mode!r}: must be DriveMode.TORQUE or DriveMode.VOLTAGE")
@@ -302,8 +308,9 @@ def voltage_mode_torque_range(p: MotorParams, joint_velocity: float) -> tuple[fl
     The winding voltage is clipped to +-V (``voltage_limit_V``), so the current spans
     [(-V - Kb r q')/R, (V - Kb r q')/R], and the drive's current limit cuts that to
     [-I_max, I_max]; times r Kt. When back-EMF alone exceeds V + R I_max (over-speed) the two
-    intervals do not overlap and every voltage gives the current limit on the side back-EMF
-    pushes to, so lo = hi (the same rule as :func:`motor_current`). Raises ValueError for a
+    intervals do not overlap: the drive sits at the supply limit opposing the back-EMF and
+    the current (+-V - emf)/R flows, beyond I_max, whatever the voltage command, so lo = hi
+    (the same rule as :func:`motor_current` and core.plant). Raises ValueError for a
     non-finite velocity.
     """
     w = float(joint_velocity)
@@ -316,7 +323,7 @@ def voltage_mode_torque_range(p: MotorParams, joint_velocity: float) -> tuple[fl
     i_hi = min(i_max, (v_max - emf) / res)
     if i_lo > i_hi:
         # Over-speed: (V - emf)/R < -I_max (moving forward) or (-V - emf)/R > I_max (backward).
-        i_lo = i_hi = -i_max if emf > 0.0 else i_max
+        i_lo = i_hi = (v_max - emf) / res if emf > 0.0 else (-v_max - emf) / res
     rkt = p.torque_per_amp_Nm_A
     return rkt * i_lo, rkt * i_hi
 

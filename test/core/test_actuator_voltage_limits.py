@@ -45,12 +45,15 @@ def test_voltage_mode_torque_range_closed_form() -> None:
     assert 27.0 < hi < 27.5
     assert voltage_mode_torque_range(HIP, 10.5) == pytest.approx((-PEAK_HIP, hi), rel=1e-12)
     assert voltage_mode_torque_range(HIP, -10.5) == pytest.approx((-hi, PEAK_HIP), rel=1e-12)
-    # Over-speed (back-EMF > V + R I_max: above 12.74 rad/s): the current limit on the side
-    # back-EMF pushes to, whatever the voltage.
+    # Over-speed (back-EMF > V + R I_max: above 12.74 rad/s): the drive sits at the supply
+    # limit opposing the back-EMF and (V - Kb r q')/R flows, beyond the current limit,
+    # whatever the voltage: at 14 rad/s (43.1 V of back-EMF) -42.5 A, -131 N m.
     w_over = (VMAX + 0.21 * 24.0) / KB_R_HIP
     assert 12.7 < w_over < 12.8
-    assert voltage_mode_torque_range(HIP, 14.0) == pytest.approx((-PEAK_HIP, -PEAK_HIP))
-    assert voltage_mode_torque_range(HIP, -14.0) == pytest.approx((PEAK_HIP, PEAK_HIP))
+    over = RKT_HIP * (VMAX - KB_R_HIP * 14.0) / 0.21
+    assert -132.0 < over < -130.0
+    assert voltage_mode_torque_range(HIP, 14.0) == pytest.approx((over, over), rel=1e-12)
+    assert voltage_mode_torque_range(HIP, -14.0) == pytest.approx((-over, -over), rel=1e-12)
     with pytest.raises(ValueError, match="joint_velocity = nan"):
         voltage_mode_torque_range(HIP, math.nan)
 
@@ -78,10 +81,11 @@ def test_voltage_mode_torque_limits_intersect_or_collapse() -> None:
     # No overlap: the drive's torque nearest the controller's range is what is applied.
     assert voltage_mode_torque_limits(HIP, 10.5, 40.0, 74.16) == \
         pytest.approx((hi_fast, hi_fast), rel=1e-12)
+    over = RKT_HIP * (VMAX - KB_R_HIP * 14.0) / 0.21     # -131 N m (over-speed)
     assert voltage_mode_torque_limits(HIP, 14.0, -50.0, 50.0) == \
-        pytest.approx((-PEAK_HIP, -PEAK_HIP))
+        pytest.approx((over, over), rel=1e-12)
     assert voltage_mode_torque_limits(HIP, -14.0, -50.0, 50.0) == \
-        pytest.approx((PEAK_HIP, PEAK_HIP))
+        pytest.approx((-over, -over), rel=1e-12)
     assert voltage_mode_torque_limits(HIP, 0.0) == pytest.approx((-PEAK_HIP, PEAK_HIP))
 
 
@@ -108,3 +112,24 @@ def test_clipped_demand_is_the_torque_the_drive_applies(j: int) -> None:
         d_lo, d_hi = voltage_mode_torque_range(p, w)
         assert tau_cmd == pytest.approx(min(max(min(max(u, u_min), u_max), d_lo), d_hi),
                                         abs=1e-12 * peak)
+
+
+@pytest.mark.parametrize("j", [0, 1])
+def test_motor_current_is_the_plants_current(j: int) -> None:
+    """core.actuator.motor_current and the plant's inlined drive model (LegPlant._motor) give
+    the same current and voltage in both modes, at every speed up to over-speed and with any
+    command: the controllers' limits (built on motor_current) describe the drive the plant
+    emulates."""
+    from gpcleg_ros.core.plant import LegPlant
+    p = DEFAULT_MOTORS[j]
+    for mode in (DriveMode.TORQUE, DriveMode.VOLTAGE):
+        plant = LegPlant(mode=mode)
+        scale = p.peak_torque_Nm if mode is DriveMode.TORQUE else p.voltage_limit_V
+        for w in np.linspace(-1.5, 1.5, 61) * p.no_load_speed_rad_s:
+            for c in (-3.0, -1.0, -0.2, 0.0, 0.4, 1.0, 3.0):
+                plant._cmd = (c * scale, c * scale)
+                i_p, v_p, _ = plant._motor(j, w)
+                i_a, v_a, _ = motor_current(p, mode, c * scale, w)
+                assert i_p == pytest.approx(i_a, rel=1e-12, abs=1e-12), (mode, w, c)
+                assert v_p == pytest.approx(v_a, rel=1e-12, abs=1e-9), (mode, w, c)
+                assert abs(v_a) <= p.voltage_limit_V * (1 + 1e-12)
