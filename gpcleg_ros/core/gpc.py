@@ -358,7 +358,8 @@ class JointController(Protocol):
 
     def reset(self, y_rad: float, u: float | None = None) -> None: ...
 
-    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0) -> ControlOutput: ...
+    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
+             limits: tuple[float, float] | None = None) -> ControlOutput: ...
 
 
 class GpcIController:
@@ -399,9 +400,14 @@ class GpcIController:
         """Integral compensator state, N m."""
         return self._u_i
 
-    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0) -> ControlOutput:
-        """One sample: measured angle ``y_rad`` (rad), reference ``w_rad`` (N2+1,) rad."""
+    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
+             limits: tuple[float, float] | None = None) -> ControlOutput:
+        """One sample: measured angle ``y_rad`` (rad), reference ``w_rad`` (N2+1,) rad,
+        feedforward ``u_ff`` N m. ``limits``: (lo, hi) N m, this sample's command range in
+        place of (``params.u_min``, ``params.u_max``), e.g. what a voltage-limited drive can
+        deliver at the joint's speed; saturation and anti-windup act against it."""
         p = self.params
+        u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
         kw = float(self._k @ w_rad[p.n1 : p.n2 + 1])
         w0 = float(w_rad[0])
         if not math.isfinite(y_rad + kw + w0 + u_ff):
@@ -418,13 +424,13 @@ class GpcIController:
         err = w0 - y_rad
         u_i_next = self._u_i + p.ki_Nm_per_rad_s * p.sample_time_s * err
         u_total = u_fb + self._u_i + u_ff
-        u_sat = min(max(u_total, p.u_min), p.u_max)
+        u_sat = min(max(u_total, u_min), u_max)
         saturated = u_sat != u_total
         if saturated:
             # Anti-windup: the GPC remembers what it could apply; the integrator freezes when
             # its growth would push the command further into the limit.
             u_fb = u_sat - self._u_i - u_ff
-            if (u_total > p.u_max and err > 0) or (u_total < p.u_min and err < 0):
+            if (u_total > u_max and err > 0) or (u_total < u_min and err < 0):
                 u_i_next = self._u_i
         du_applied = u_fb - self._u_gpc
         self._u_gpc = u_fb

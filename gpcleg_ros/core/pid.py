@@ -67,9 +67,13 @@ class PidController:
         self._e_prev: float | None = None
         self._bumpless_u: float | None = None if u is None else float(u)
 
-    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0) -> ControlOutput:
-        """One sample: ``w_rad[0]`` is w(t) in rad. Returns the saturated command in N m."""
+    def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
+             limits: tuple[float, float] | None = None) -> ControlOutput:
+        """One sample: ``w_rad[0]`` is w(t) in rad. Returns the saturated command in N m.
+        ``limits``: (lo, hi) N m, this sample's command range in place of (``params.u_min``,
+        ``params.u_max``); saturation and the conditional integration act against it."""
         p = self.params
+        u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
         w0 = float(w_rad[0])
         if not math.isfinite(y_rad + w0 + u_ff):
             raise ValueError(f"PID input not finite: y_rad = {y_rad!r}, reference w(t) = {w0!r}, "
@@ -83,11 +87,11 @@ class PidController:
             self._i = self._bumpless_u - u_fb
             self._bumpless_u = None
         u_total = u_fb + self._i + u_ff
-        u = min(max(u_total, p.u_min), p.u_max)
+        u = min(max(u_total, u_min), u_max)
         saturated = u != u_total
         i_now = self._i
         # Forward Euler: the integral used now holds errors up to t-1.
-        if not (saturated and ((u_total > p.u_max and e > 0) or (u_total < p.u_min and e < 0))):
+        if not (saturated and ((u_total > u_max and e > 0) or (u_total < u_min and e < 0))):
             self._i += p.ki * p.sample_time_s * e
         return ControlOutput(u=u, saturated=saturated, u_feedback=u_fb, u_integral=i_now)
 

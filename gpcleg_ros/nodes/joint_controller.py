@@ -63,7 +63,7 @@ from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, MotorParams,
                                       torque_to_voltage, voltage_mode_torque_limits)
 from gpcleg_ros.core.gait import HermiteSpline
-from gpcleg_ros.core.gpc import ControlOutput, JointController
+from gpcleg_ros.core.gpc import JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
 from gpcleg_ros.parameters import (Check, ParameterError, RuntimeUpdater, Spec, choice,
@@ -209,10 +209,6 @@ class JointControllerNode(Node):
         self._ts_ns = cv.seconds_to_ns(self.sample_time_s)
         self.voltage_mode = self.common.command_mode == DriveMode.VOLTAGE.value
         self._motor = self.common.motor   # read-only parameters: fixed for the node's life
-        # The controller params last narrowed to the drive's torque range (voltage mode),
-        # keyed by the controller they belong to and the limits: the range is often constant
-        # (current limit), and a run-time swap must not reuse the old controller's params.
-        self._limited: tuple[Any, float, float, Any] | None = None
         self.controller: JointController = self._build(values)
         self._updater = RuntimeUpdater(
             self, self._specs, values, self._apply_runtime,
@@ -481,7 +477,7 @@ class JointControllerNode(Node):
             # u_min/u_max: the anti-windup then holds what is applied while the voltage clips.
             lo, hi = voltage_mode_torque_limits(self._motor, dq, self.common.u_min_Nm,
                                                 self.common.u_max_Nm)
-            out = self._step_within(y, w[:, j], u_ff, lo, hi)
+            out = self.controller.step(y, w[:, j], u_ff, (lo, hi))
         else:
             out = self.controller.step(y, w[:, j], u_ff)
         u = out.u
@@ -489,8 +485,8 @@ class JointControllerNode(Node):
         if self.voltage_mode:
             u = float(torque_to_voltage(self._motor, u, dq))
             vmax = self._motor.voltage_limit_V
-            # Reached only by rounding, or over-speed (the drive's current limit then holds
-            # the torque the controller was told).
+            # Reached only by rounding, or over-speed (the drive then sits at the supply
+            # limit and delivers the one torque the controller was limited to, lo = hi).
             if u > vmax or u < -vmax:
                 u = vmax if u > vmax else -vmax
                 saturated = True
@@ -508,30 +504,6 @@ class JointControllerNode(Node):
         self._step_time_sum += dt
         if dt > self._step_time_max:
             self._step_time_max = dt
-
-    def _step_within(self, y: float, w: np.ndarray, u_ff: float, lo: float, hi: float
-                     ) -> ControlOutput:
-        """``controller.step`` with the command limits of this sample, (lo, hi) in N m.
-
-        The core controllers (GpcIController, PidController) read ``params.u_min`` and
-        ``params.u_max`` in every step and apply their anti-windup against them, so the step
-        runs with a copy of ``params`` holding (lo, hi); ``params`` is restored after it.
-        """
-        ctl: Any = self.controller
-        p = ctl.params
-        if lo == p.u_min and hi == p.u_max:
-            return ctl.step(y, w, u_ff)
-        c = self._limited
-        if c is not None and c[0] is ctl and c[1] == lo and c[2] == hi:
-            narrowed = c[3]
-        else:
-            narrowed = dataclasses.replace(p, u_min=lo, u_max=hi)
-            self._limited = (ctl, lo, hi, narrowed)
-        ctl.params = narrowed
-        try:
-            return ctl.step(y, w, u_ff)
-        finally:
-            ctl.params = p
 
     # ---- diagnostics ---------------------------------------------------------------------
     @property

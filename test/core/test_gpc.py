@@ -168,6 +168,35 @@ def test_saturation_and_anti_windup() -> None:
     assert abs(ctl.integral) <= 500.0 * p.sample_time_s * 1.0 + 1e-12
 
 
+def test_per_sample_limits_act_as_the_parameters_limits() -> None:
+    """step(..., limits=(lo, hi)) saturates and anti-winds-up exactly as a controller whose
+    params hold (lo, hi), sample for sample, and leaves params alone (voltage mode narrows
+    the limits to what the drive delivers at the joint's speed, per sample)."""
+    model, params = PAPER_GPC["hip"]
+    wide = GpcIController(model, replace(params, u_min=-50.0, u_max=50.0))
+    rng = np.random.default_rng(3)
+    lims = [(-5.0, 5.0), (-2.0, 8.0), (-50.0, 50.0)]
+    narrow = {lim: GpcIController(model, replace(params, u_min=lim[0], u_max=lim[1]))
+              for lim in lims}
+    for _ in range(300):
+        lim = lims[int(rng.integers(len(lims)))]
+        y, w = float(rng.normal(0.0, 0.3)), np.full(params.n2 + 1, float(rng.normal(0.0, 0.5)))
+        # The reference controller for this sample: same state as `wide` so far.
+        ref = narrow[lim]
+        ref.__dict__.update({k: (v.copy() if isinstance(v, np.ndarray) else v)
+                             for k, v in wide.__dict__.items() if k != "params"})
+        a, b = wide.step(y, w, 0.1, lim), ref.step(y, w, 0.1)
+        assert (a.u, a.saturated, a.u_feedback, a.u_integral) == \
+            pytest.approx((b.u, b.saturated, b.u_feedback, b.u_integral), abs=1e-12)
+        assert lim[0] <= a.u <= lim[1]
+        np.testing.assert_array_equal(wide._duf, ref._duf)
+        assert wide.integral == ref.integral
+    assert (wide.params.u_min, wide.params.u_max) == (-50.0, 50.0)
+    # A collapsed range (over-speed in voltage mode: lo = hi) gives exactly that torque.
+    out = wide.step(0.0, np.full(params.n2 + 1, 1.0), 0.0, (3.0, 3.0))
+    assert out.u == 3.0 and out.saturated
+
+
 @pytest.mark.parametrize(
     ("change", "name"),
     [({"lambda_": -1.0}, "lambda"), ({"n1": 5, "n2": 3}, "n2"), ({"nu": 30}, "nu"),

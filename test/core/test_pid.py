@@ -58,3 +58,21 @@ def test_non_finite_measurement_refused() -> None:
     ctl = PidController(PAPER_PID["hip"])
     with pytest.raises(ValueError, match="finite"):
         ctl.step(float("nan"), np.array([0.0]))
+
+
+def test_per_sample_limits_act_as_the_parameters_limits() -> None:
+    """step(..., limits=(lo, hi)) equals a PID whose params hold (lo, hi), with the same
+    conditional integration, sample for sample; params stay as they were."""
+    from dataclasses import replace
+    base = PAPER_PID["knee"]
+    wide = PidController(replace(base, u_min=-50.0, u_max=50.0))
+    ref = PidController(replace(base, u_min=-1.0, u_max=2.0))
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        y, w0 = float(rng.normal(0.0, 0.3)), float(rng.normal(0.0, 0.5))
+        a = wide.step(y, np.array([w0]), 0.2, (-1.0, 2.0))
+        b = ref.step(y, np.array([w0]), 0.2)
+        assert (a.u, a.saturated, a.u_feedback, a.u_integral) == \
+            (b.u, b.saturated, b.u_feedback, b.u_integral)
+    assert any(wide.step(0.0, np.array([5.0]), 0.0, (-1.0, 2.0)).saturated for _ in range(3))
+    assert (wide.params.u_min, wide.params.u_max) == (-50.0, 50.0)
