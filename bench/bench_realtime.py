@@ -34,11 +34,14 @@ then):
   0.5 ms at SCHED_FIFO 95, above the graph) runs next to every graph and records every
   interval in which the machine ran nothing of it for 0.2 ms or more; the plant logs the
   window of every missed step (``miss_log_path``: state published -> the tick that found it
-  unanswered, or the lost tick). A miss whose window overlaps no probe stall is one that the
-  graph itself caused (its latency, or the processes competing for the two CPUs). "machine
-  stalled %" is the probe's stalled time over the window. The probe sees a stall only where
-  it covers one of its wake-ups, so a short stall may go unseen: the figure is an upper bound
-  of the graph's own share.
+  unanswered, or the lost tick). A miss whose window, or the period before it, overlaps no
+  probe stall is one that the graph itself caused (its latency, its own long callbacks, or
+  the processes competing for the two CPUs). The period before counts because after a stall
+  the plant catches up with ticks already due: the state it then publishes has far less than
+  a period to be answered. "machine stalled %" is the probes' stalled time over the window.
+  A probe sees a stall only where it covers one of its wake-ups, so a short stall may go
+  unseen: the figure is an upper bound of the graph's own share. ``--from-json FILE
+  --reattribute DIR`` recounts an earlier run from its files.
 
 First, the machine floor (``--floor-s``, default 10 s per rate and RT setting; ``--floor-only``
 for just that): the stall probe alone sleeping one period, no ROS, with and without
@@ -207,16 +210,40 @@ def machine_floor(rt: int, secs: float, period: float, tmpdir: Path) -> dict:
             "phase_locked_n": n_big}
 
 
-def attribute_misses(misses: "np.ndarray", stalls: list[list[float]]) -> int:
-    """How many miss windows (rows [from_s, to_s, kind] of the plant's miss log) overlap a
-    stall of the probe ([from_s, to_s], sorted, disjoint): the misses the machine explains."""
+def attribute_misses(misses: "np.ndarray", stalls: list[list[float]],
+                     lookback_s: float = 0.0) -> int:
+    """How many misses the machine explains: miss windows (rows [from_s, to_s, kind] of the
+    plant's miss log), widened by ``lookback_s`` before their start, that overlap a stall of
+    the probes ([from_s, to_s], sorted, disjoint).
+
+    The lookback (one period in the tables) counts the misses right after a stall: the plant
+    then catches up with ticks already due, so the state it publishes has much less than a
+    period to be answered (such windows are 0.05-0.3 ms long and begin within 2 ms of the end
+    of a stall of 20-75 ms)."""
     import numpy as np
     if misses.size == 0 or not stalls:
         return 0
     st = np.asarray(stalls)
     i = np.searchsorted(st[:, 0], misses[:, 1], side="left") - 1  # last stall starting before
     ok = i >= 0
-    return int(np.count_nonzero(ok & (st[np.maximum(i, 0), 1] > misses[:, 0])))
+    return int(np.count_nonzero(ok & (st[np.maximum(i, 0), 1] > misses[:, 0] - lookback_s)))
+
+
+def attribution(raw: Path, tag: str, n_misses: int, rate: float) -> tuple[int, int]:
+    """(logged, explained) misses of run ``tag`` from its files in ``raw``: the plant's miss
+    log (its first ``n_misses`` rows are the misses of the reported statistics, one row per
+    counted miss, in order; later rows came after that report) and the probes' stalls, with
+    a lookback of one period."""
+    misses = read_miss_log(raw / f"misses_{tag}.csv")[:n_misses]
+    return int(misses.shape[0]), attribute_misses(misses, probe_stalls(raw, tag), 1.0 / rate)
+
+
+def probe_stalls(raw: Path, tag: str) -> list[list[float]]:
+    """The union of the stalls of every CPU's probe of run ``tag``: a stall of any CPU counts,
+    since the graph's threads move between CPUs (most stalls hit every CPU at once, see the
+    machine floor's all_cpus_share)."""
+    return merge([iv for f in sorted(raw.glob(f"probe_{tag}.cpu*.json"))
+                  for iv in json.loads(f.read_text())["stalls"]])
 
 
 def read_miss_log(path: Path) -> "np.ndarray":
@@ -255,9 +282,13 @@ def start_graph(group: bl.ProcGroup, mode: str, params: Path, rt: int, executor:
     return procs
 
 
+def run_tag(mode: str, rate: float, rt: int) -> str:
+    return f"{mode}_{rate:g}_{rt}"
+
+
 def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duration: float,
              domain: int, executor: str, tmpdir: Path) -> dict:
-    tag = f"{mode}_{rate:g}_{rt}"
+    tag = run_tag(mode, rate, rt)
     miss_log = tmpdir / f"misses_{tag}.csv"
     probe_out = tmpdir / f"probe_{tag}.json"
     params = bl.params_for_rate(rate, tmpdir, {"leg_plant": {"miss_log_path": str(miss_log)}})
@@ -311,17 +342,13 @@ def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duratio
         group.stop()
     cpu = {n: bl.percent_of_core(ticks1[n] - ticks0[n], t1 - t0) for n in procs}
     f = float
-    # The log's first run_step_misses rows are the misses of the reported statistics (one row
-    # per counted miss, in order); the rest came after that report.
-    misses = read_miss_log(miss_log)[:int(values["run_step_misses"])]
+    logged, explained = attribution(tmpdir, tag, int(values["run_step_misses"]), rate)
     prs = [json.loads(probe_out.with_suffix(f".cpu{c}.json").read_text()) for c in cpus()]
-    # A stall of any CPU counts: the graph's threads move between CPUs (most stalls hit
-    # every CPU at once, see the machine floor's all_cpus_share).
-    stalls = merge([iv for pr in prs for iv in pr["stalls"]])
+    stalls = probe_stalls(tmpdir, tag)
     in_window = [[max(a, t0), min(b, t1)] for a, b in stalls if b > t0 and a < t1]
-    explained = attribute_misses(misses, stalls)
     return {
-        "logged_misses": int(misses.shape[0]), "machine_explained_misses": explained,
+        "logged_misses": logged, "machine_explained_misses": explained,
+        "raw_dir": str(tmpdir),
         "probe_priority": min(pr["priority"] for pr in prs),
         "probe_error": " ".join(pr.get("error", "") for pr in prs).strip(),
         "machine_stalled_pct": 100.0 * length(in_window) / (t1 - t0),
@@ -412,9 +439,18 @@ def main() -> int:
     ap.add_argument("--floor-only", action="store_true", help="only the machine floor")
     ap.add_argument("--from-json", type=Path, default=None,
                     help="print the tables of an earlier --json file and exit")
+    ap.add_argument("--reattribute", type=Path, default=None, metavar="DIR",
+                    help="with --from-json: recount the misses the machine explains from the "
+                         "runs' miss logs and probe files in DIR (the run's temporary "
+                         "directory, 'raw_dir' in the JSON)")
     args = ap.parse_args()
     if args.from_json:
         data = json.loads(args.from_json.read_text())
+        if args.reattribute:
+            for r in data["runs"]:
+                r["logged_misses"], r["machine_explained_misses"] = attribution(
+                    args.reattribute, run_tag(r["mode"], r["rate_hz"], r["rt_priority"]),
+                    r["step_misses"], r["rate_hz"])
         print(f"# {data['machine']}")
         for f in data["floors"]:
             print(fmt_floor(f))
