@@ -21,10 +21,11 @@ velocity (``actuator.voltage_mode_torque_limits``), so the voltage stays within 
 the anti-windup (GPC memory, integrators) holds the torque actually applied instead of winding
 up while the voltage is clipped.
 
-Reference handling. A message is resampled once onto every controller sample time it covers
-(the grid is the state stamps, t0 + k Ts); a step then only slices that table. Because the
-reference points sit on a global grid (gait_reference), any message covering [t, t+P Ts]
-gives the same numbers, bit for bit.
+Reference handling. A message is resampled onto the controller sample times it covers (the
+grid is the state stamps, t0 + k Ts), on demand, a chunk at a time; a step then only slices
+that table. Because the reference points sit on a global grid (gait_reference), any message
+covering [t, t+P Ts] gives the same numbers, bit for bit. In realtime a message that arrives
+while the loop runs is read in the slack right after the next command (see _on_reference).
 
 - lockstep (use_sim_time true): if no received message covers [t, t+P Ts] yet, the answer is
   deferred until one arrives (counted as "deferred"), so the command never depends on
@@ -223,6 +224,7 @@ class JointControllerNode(Node):
         self._writer = cv.RawCommandWriter(self.joint)
         self.last_command = 0.0
         self._segments: list[_Segment] = []
+        self._ref_backlog: bytes | JointTrajectory | None = None  # read after the next command
         self._epoch_ns: int | None = None
         self._grid_offset_ns: int | None = None
         self._last_stamp_ns: int | None = None
@@ -316,7 +318,28 @@ class JointControllerNode(Node):
 
     # ---- reference -----------------------------------------------------------------------
     def _on_reference(self, msg: bytes | JointTrajectory) -> None:
-        """A reference, serialized (the subscription is raw) or a message."""
+        """A reference, serialized (the subscription is raw) or a message.
+
+        Realtime, once stepping: kept as it came and read right after the next command went
+        out (``_take_backlog``), in the slack of that period. Reading it (~0.1-0.4 ms) when it
+        arrives could fall between a state and its command and make that step miss; the step
+        in between uses the previous message, which still covers it (the points sit on one
+        global grid, so the numbers are the same). Lockstep and before the first state: read
+        at once."""
+        if self.lockstep or not self._started:
+            self._accept_reference(msg)
+            return
+        if self._ref_backlog is not None:   # two references within one period: the older now
+            self._accept_reference(self._ref_backlog)
+        self._ref_backlog = msg
+
+    def _take_backlog(self) -> None:
+        msg, self._ref_backlog = self._ref_backlog, None
+        if msg is not None:
+            self._accept_reference(msg)
+
+    def _accept_reference(self, msg: bytes | JointTrajectory) -> None:
+        """Read, check and store one reference message (refused: counted and reported)."""
         try:
             seg = cv.read_trajectory_raw(msg, JOINTS) if isinstance(msg, bytes) else \
                 cv.read_trajectory(msg, JOINTS)
@@ -457,6 +480,8 @@ class JointControllerNode(Node):
             self.controller.reset(y)
             self._hold_y = y
             self._started = True
+        if self._ref_backlog is not None and self._covering(stamp) is None:
+            self._take_backlog()   # the waiting message is needed now
         w = self._window(stamp)
         if w is None:
             w = self._held_window(stamp, y)
@@ -504,6 +529,8 @@ class JointControllerNode(Node):
         self._step_time_sum += dt
         if dt > self._step_time_max:
             self._step_time_max = dt
+        if self._ref_backlog is not None:
+            self._take_backlog()
 
     # ---- diagnostics ---------------------------------------------------------------------
     @property

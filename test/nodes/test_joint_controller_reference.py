@@ -45,3 +45,36 @@ def test_refused_reference_is_reported_and_a_good_one_is_used(graph, P) -> None:
     np.testing.assert_array_equal(seg.times_ns, want.times_ns)
     np.testing.assert_array_equal(seg.positions, want.positions)
     assert ctl.bad_references == 1
+
+
+def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
+    """While stepping in realtime a new reference waits until the next command went out (it
+    is read in that period's slack, not between a state and its command)."""
+    from sensor_msgs.msg import JointState
+    ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
+                                      parameter_overrides=P()))
+    node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
+    ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
+    state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
+                                      common.STATE_PUB_QOS)
+    cmds = graph.recorder({"/hip/command": JointState})
+    ts_ns = 10_000_000
+
+    def state(k: int) -> None:
+        state_pub.publish(cv.arrays_to_joint_state(10**9 + k * ts_ns, JOINTS, np.zeros(2),
+                                                   np.zeros(2), np.zeros(2)))
+        assert graph.spin_until(lambda: len(cmds.data["/hip/command"]) == k + 1, 5.0)
+
+    first = _reference()
+    ref_pub.publish(first)
+    assert graph.spin_until(lambda: len(ctl._segments) == 1, 5.0)   # not started: at once
+    state(0)
+    state(1)
+    second = _reference()
+    second.points[-1].positions[0] = 0.25   # another message (same grid)
+    ref_pub.publish(second)
+    assert graph.spin_until(lambda: ctl._ref_backlog is not None, 5.0)
+    assert len(ctl._segments) == 1          # waiting for the next command
+    state(2)
+    assert ctl._ref_backlog is None and len(ctl._segments) == 2
+    assert ctl.bad_references == 0
