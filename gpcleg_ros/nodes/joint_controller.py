@@ -261,8 +261,9 @@ class JointControllerNode(Node):
         self._state_sub = self.create_subscription(JointState, self.common.state_topic,
                                                    self._on_state, common.STATE_SUB_QOS,
                                                    raw=True)
+        self._diag_due = False
         self._diag_timer = common.steady_timer(self, self.common.diagnostics_period_s,
-                                               self.publish_diagnostics)
+                                               self._on_diag_timer)
 
     # ---- subclass interface --------------------------------------------------------------
     def controller_specs(self, joint: str) -> list[Spec]:
@@ -531,6 +532,8 @@ class JointControllerNode(Node):
             self._step_time_max = dt
         if self._ref_backlog is not None:
             self._take_backlog()
+        if self._diag_due:
+            self.publish_diagnostics()
 
     # ---- diagnostics ---------------------------------------------------------------------
     @property
@@ -574,7 +577,18 @@ class JointControllerNode(Node):
         return cv.diagnostic_status(f"{self.get_name()}: {self.kind} {self.joint}", level,
                                     message, values, hardware_id=self.joint)
 
+    def _on_diag_timer(self) -> None:
+        """Periodic report. While realtime stepping runs it goes out right after the next
+        command, in the slack of that period (building and publishing it, ~0.1-0.4 ms, between
+        a state and its command would delay the command); if no state came since the last
+        tick, from here."""
+        if self.lockstep or not self._started or self._diag_due:
+            self.publish_diagnostics()
+        else:
+            self._diag_due = True
+
     def publish_diagnostics(self) -> None:
+        self._diag_due = False
         st = self.diagnostics_status()
         self._held_since_diag = 0
         now = max(self.get_clock().now().nanoseconds, 0)

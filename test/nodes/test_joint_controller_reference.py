@@ -78,3 +78,32 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     state(2)
     assert ctl._ref_backlog is None and len(ctl._segments) == 2
     assert ctl.bad_references == 0
+
+
+def test_realtime_diagnostics_go_out_after_a_command(graph, P) -> None:
+    """While stepping, the periodic report waits for the next command; with no state for a
+    whole diagnostics period it goes out from the timer."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
+                                      parameter_overrides=P(diagnostics_period_s=0.2)))
+    node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
+    ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
+    state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
+                                      common.STATE_PUB_QOS)
+    rec = graph.recorder({"/diagnostics": DiagnosticArray, "/hip/command": JointState})
+    ref_pub.publish(_reference())
+    assert graph.spin_until(lambda: len(ctl._segments) == 1, 5.0)
+    state_pub.publish(cv.arrays_to_joint_state(10**9, JOINTS, np.zeros(2), np.zeros(2),
+                                               np.zeros(2)))
+    assert graph.spin_until(lambda: len(rec.data["/hip/command"]) == 1, 5.0)
+    assert graph.spin_until(lambda: ctl._diag_due, 2.0)     # the timer fired while stepping
+    n = len(rec.data["/diagnostics"])
+    graph.spin_for(0.05)
+    assert len(rec.data["/diagnostics"]) == n                # held back for the next command
+    state_pub.publish(cv.arrays_to_joint_state(10**9 + 10_000_000, JOINTS, np.zeros(2),
+                                               np.zeros(2), np.zeros(2)))
+    assert graph.spin_until(lambda: len(rec.data["/diagnostics"]) == n + 1, 2.0)
+    assert not ctl._diag_due and len(rec.data["/hip/command"]) == 2
+    # No more states: the next due report goes out from the timer a period later.
+    assert graph.spin_until(lambda: len(rec.data["/diagnostics"]) >= n + 2, 2.0)
