@@ -57,7 +57,10 @@ gait_reference:
   ros__parameters:
     point_spacing_s: 0.02          # 20 points per controller horizon; Hermite in between
     horizon_s: 0.5                 # >= N2 Ts = 0.1 s
-    publish_rate_hz: 10.0          # ~31 points per message, ~0.3 ms to publish
+    publish_rate_hz: 2.0           # 53 points per message (1 s ahead). Every message costs each
+                                   # controller ~0.1-0.4 ms to read, mostly per message, not per
+                                   # point: at 10 Hz that cost made most of the graph's own misses
+                                   # at 1 kHz (bench/RESULTS.md); the values are the same either way
     stride_time_s: 1.09
     subject: ""
     side: R
