@@ -549,40 +549,62 @@ def decode_joint_state(buf: bytes) -> RawJointState:
     return RawJointState(_Header(_Stamp(sec, nanosec), frame_id), names, *arrays)
 
 
+class _CdrWriter:
+    """Little-endian CDR serialization with zeroed padding (the encoders below)."""
+
+    def __init__(self) -> None:
+        self.out = bytearray(CDR_LE_HEADER)
+
+    def pad(self, align: int) -> None:
+        self.out.extend(bytes(_pad(len(self.out), align) - len(self.out)))
+
+    def uint32(self, n: int) -> None:
+        self.pad(4)
+        self.out.extend(struct.pack("<I", n))
+
+    def sec_nanosec(self, sec: int, nanosec: int) -> None:
+        self.pad(4)
+        self.out.extend(struct.pack("<iI", sec, nanosec))
+
+    def string(self, text: str) -> None:
+        data = text.encode("utf-8") + b"\x00"
+        self.uint32(len(data))
+        self.out.extend(data)
+
+    def doubles(self, values: Sequence[float]) -> int | None:
+        """A sequence<double>; returns the offset of its first double (None when empty)."""
+        vals = [float(v) for v in values]
+        self.uint32(len(vals))
+        if not vals:
+            return None
+        self.pad(8)
+        first = len(self.out)
+        self.out.extend(struct.pack(f"<{len(vals)}d", *vals))
+        return first
+
+    def header(self, stamp_ns: int, frame_id: str, names: Sequence[str]) -> None:
+        """std_msgs/Header then a sequence<string> of names (JointState, JointTrajectory)."""
+        t = ns_to_time(stamp_ns)
+        self.sec_nanosec(t.sec, t.nanosec)
+        self.string(frame_id)
+        self.uint32(len(names))
+        for n in names:
+            self.string(str(n))
+
+
 def encode_joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[float],
                        velocity: Sequence[float], effort: Sequence[float],
                        frame_id: str = "") -> tuple[bytearray, dict[str, int]]:
     """Serialize a JointState (zeroed padding, exact length) and return it with the byte
     offsets of ``stamp`` and of the first double of each non-empty array."""
-    out = bytearray(CDR_LE_HEADER)
-    offsets: dict[str, int] = {}
-
-    def pad(align: int) -> None:
-        out.extend(bytes(_pad(len(out), align) - len(out)))
-
-    def string(text: str) -> None:
-        data = text.encode("utf-8") + b"\x00"
-        pad(4)
-        out.extend(struct.pack("<I", len(data)))
-        out.extend(data)
-
-    t = ns_to_time(stamp_ns)
-    offsets["stamp"] = len(out)
-    out.extend(struct.pack("<iI", t.sec, t.nanosec))
-    string(frame_id)
-    pad(4)
-    out.extend(struct.pack("<I", len(names)))
-    for n in names:
-        string(str(n))
+    w = _CdrWriter()
+    offsets: dict[str, int] = {"stamp": len(w.out)}
+    w.header(stamp_ns, frame_id, names)
     for key, values in (("position", position), ("velocity", velocity), ("effort", effort)):
-        vals = [float(v) for v in values]
-        pad(4)
-        out.extend(struct.pack("<I", len(vals)))
-        if vals:
-            pad(8)
-            offsets[key] = len(out)
-            out.extend(struct.pack(f"<{len(vals)}d", *vals))
-    return out, offsets
+        first = w.doubles(values)
+        if first is not None:
+            offsets[key] = first
+    return w.out, offsets
 
 
 class RawJointStateWriter:
@@ -941,39 +963,17 @@ def encode_trajectory(stamp_ns: int, joint_names: Sequence[str],
                       velocities: np.ndarray, frame_id: str = "") -> bytearray:
     """Serialize a JointTrajectory with positions and velocities ((n, nj) arrays) per point,
     empty accelerations and effort (zeroed padding, exact length)."""
-    out = bytearray(CDR_LE_HEADER)
-
-    def pad(align: int) -> None:
-        out.extend(bytes(_pad(len(out), align) - len(out)))
-
-    def string(text: str) -> None:
-        data = text.encode("utf-8") + b"\x00"
-        pad(4)
-        out.extend(struct.pack("<I", len(data)))
-        out.extend(data)
-
-    t = ns_to_time(stamp_ns)
-    out.extend(struct.pack("<iI", t.sec, t.nanosec))
-    string(frame_id)
-    pad(4)
-    out.extend(struct.pack("<I", len(joint_names)))
-    for name in joint_names:
-        string(str(name))
+    w = _CdrWriter()
+    w.header(stamp_ns, frame_id, joint_names)
     pos = np.asarray(positions, dtype=np.float64)
     vel = np.asarray(velocities, dtype=np.float64)
-    pad(4)
-    out.extend(struct.pack("<I", len(time_from_start_ns)))
+    w.uint32(len(time_from_start_ns))
     for k, tfs in enumerate(time_from_start_ns):
         for row in (pos[k], vel[k], (), ()):
-            pad(4)
-            out.extend(struct.pack("<I", len(row)))
-            if len(row):
-                pad(8)
-                out.extend(struct.pack(f"<{len(row)}d", *row))
+            w.doubles(row)
         d = ns_to_duration(tfs)
-        pad(4)
-        out.extend(struct.pack("<iI", d.sec, d.nanosec))
-    return out
+        w.sec_nanosec(d.sec, d.nanosec)
+    return w.out
 
 
 class RawTrajectoryWriter:
