@@ -35,7 +35,7 @@ import math
 import numbers
 from dataclasses import dataclass, fields
 from enum import Enum
-from typing import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -274,12 +274,20 @@ def torque_to_voltage(p: MotorParams | Sequence[MotorParams], torque_Nm: float |
     if isinstance(p, MotorParams):
         return (p.resistance_ohm * float(torque_Nm) / p.torque_per_amp_Nm_A
                 + p.back_emf_Vs * p.gear_ratio * float(joint_velocity))
-    tau = np.asarray(torque_Nm, dtype=float).reshape(-1)
+    return _per_joint(torque_to_voltage, p, torque_Nm, joint_velocity, "torques")
+
+
+def _per_joint(fn: Callable[[MotorParams, float, float], float], p: Sequence[MotorParams],
+               x: float | np.ndarray,
+               joint_velocity: float | np.ndarray, what: str) -> np.ndarray:
+    """``fn(p_j, x_j, velocity_j)`` for each joint j: (n_joints,) array; ValueError naming
+    ``fn`` when the lengths disagree."""
+    xs = np.asarray(x, dtype=float).reshape(-1)
     vel = np.asarray(joint_velocity, dtype=float).reshape(-1)
-    if not (len(p) == tau.size == vel.size):
-        raise ValueError(f"torque_to_voltage: {len(p)} motors, {tau.size} torques, {vel.size} "
+    if not (len(p) == xs.size == vel.size):
+        raise ValueError(f"{fn.__name__}: {len(p)} motors, {xs.size} {what}, {vel.size} "
                          "velocities: must match")
-    return np.array([torque_to_voltage(pj, tj, wj) for pj, tj, wj in zip(p, tau, vel)])
+    return np.array([fn(pj, xj, wj) for pj, xj, wj in zip(p, xs, vel)])
 
 
 def voltage_to_torque(p: MotorParams | Sequence[MotorParams], voltage_V: float | np.ndarray,
@@ -294,12 +302,7 @@ def voltage_to_torque(p: MotorParams | Sequence[MotorParams], voltage_V: float |
         return (p.torque_per_amp_Nm_A
                 * (float(voltage_V) - p.back_emf_Vs * p.gear_ratio * float(joint_velocity))
                 / p.resistance_ohm)
-    v = np.asarray(voltage_V, dtype=float).reshape(-1)
-    vel = np.asarray(joint_velocity, dtype=float).reshape(-1)
-    if not (len(p) == v.size == vel.size):
-        raise ValueError(f"voltage_to_torque: {len(p)} motors, {v.size} voltages, {vel.size} "
-                         "velocities: must match")
-    return np.array([voltage_to_torque(pj, vj, wj) for pj, vj, wj in zip(p, v, vel)])
+    return _per_joint(voltage_to_torque, p, voltage_V, joint_velocity, "voltages")
 
 
 def voltage_mode_torque_range(p: MotorParams, joint_velocity: float) -> tuple[float, float]:
