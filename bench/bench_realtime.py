@@ -34,11 +34,12 @@ then):
   0.5 ms at SCHED_FIFO 95, above the graph) runs next to every graph and records every
   interval in which the machine ran nothing of it for 0.2 ms or more; the plant logs the
   window of every missed step (``miss_log_path``: state published -> the tick that found it
-  unanswered, or the lost tick). A miss whose window, or the period before it, overlaps no
-  probe stall is one that the graph itself caused (its latency, its own long callbacks, or
-  the processes competing for the two CPUs). The period before counts because after a stall
-  the plant catches up with ticks already due: the state it then publishes has far less than
-  a period to be answered. "machine stalled %" is the probes' stalled time over the window.
+  unanswered, or the lost tick). A miss whose window, or the 3 periods before it
+  (``RECOVERY_PERIODS``), overlaps no probe stall is one that the graph itself caused (its
+  latency, its own long callbacks, or the processes competing for the two CPUs). The periods
+  before count because after a stall the plant catches up with ticks already due and its
+  next ticks come early: the states it then publishes have far less than a period to be
+  answered. "machine stalled %" is the probes' stalled time over the window.
   A probe sees a stall only where it covers one of its wake-ups, so a short stall may go
   unseen: the figure is an upper bound of the graph's own share. ``--from-json FILE
   --reattribute DIR`` recounts an earlier run from its files.
@@ -210,16 +211,22 @@ def machine_floor(rt: int, secs: float, period: float, tmpdir: Path) -> dict:
             "phase_locked_n": n_big}
 
 
+#: A miss that begins within this many periods after a machine stall is the machine's: the
+#: graph recovers from a stall within 3 periods (at 100 Hz every miss without a stall in its
+#: own window began 10 - 27 ms after one); at 1 kHz that is 3 ms, 1 - 2 % of the time.
+RECOVERY_PERIODS = 3
+
+
 def attribute_misses(misses: "np.ndarray", stalls: list[list[float]],
                      lookback_s: float = 0.0) -> int:
     """How many misses the machine explains: miss windows (rows [from_s, to_s, kind] of the
     plant's miss log), widened by ``lookback_s`` before their start, that overlap a stall of
     the probes ([from_s, to_s], sorted, disjoint).
 
-    The lookback (one period in the tables) counts the misses right after a stall: the plant
-    then catches up with ticks already due, so the state it publishes has much less than a
-    period to be answered (such windows are 0.05-0.3 ms long and begin within 2 ms of the end
-    of a stall of 20-75 ms)."""
+    The lookback (RECOVERY_PERIODS periods in the tables) counts the misses right after a
+    stall: the plant then catches up with ticks already due and its timer's next tick comes
+    early, so the states it publishes have much less than a period to be answered (windows of
+    0.05 - 6 ms, beginning 0 - 27 ms after the end of a 20 - 75 ms stall at 100 Hz)."""
     import numpy as np
     if misses.size == 0 or not stalls:
         return 0
@@ -233,9 +240,10 @@ def attribution(raw: Path, tag: str, n_misses: int, rate: float) -> tuple[int, i
     """(logged, explained) misses of run ``tag`` from its files in ``raw``: the plant's miss
     log (its first ``n_misses`` rows are the misses of the reported statistics, one row per
     counted miss, in order; later rows came after that report) and the probes' stalls, with
-    a lookback of one period."""
+    a lookback of RECOVERY_PERIODS periods."""
     misses = read_miss_log(raw / f"misses_{tag}.csv")[:n_misses]
-    return int(misses.shape[0]), attribute_misses(misses, probe_stalls(raw, tag), 1.0 / rate)
+    return int(misses.shape[0]), attribute_misses(misses, probe_stalls(raw, tag),
+                                                  RECOVERY_PERIODS / rate)
 
 
 def probe_stalls(raw: Path, tag: str) -> list[list[float]]:
