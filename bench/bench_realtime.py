@@ -295,7 +295,7 @@ def run_tag(mode: str, rate: float, rt: int) -> str:
 
 
 def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duration: float,
-             domain: int, executor: str, tmpdir: Path) -> dict:
+             domain: int, executor: str, tmpdir: Path, probe: bool = True) -> dict:
     tag = run_tag(mode, rate, rt)
     miss_log = tmpdir / f"misses_{tag}.csv"
     probe_out = tmpdir / f"probe_{tag}.json"
@@ -308,7 +308,7 @@ def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duratio
     try:
         probes = [group.start(f"stall_probe_cpu{c}", probe_argv(
             PROBE_PERIOD_S, PROBE_PRIORITY, 0.0, probe_out.with_suffix(f".cpu{c}.json"), c), env)
-            for c in cpus()]
+            for c in (cpus() if probe else [])]
         procs = start_graph(group, mode, params, rt, executor, env)
         t_wait = time.monotonic()
         while True:  # until the plant's run statistics have started
@@ -350,18 +350,20 @@ def run_case(watch: DiagnosticsWatcher, mode: str, rate: float, rt: int, duratio
         group.stop()
     cpu = {n: bl.percent_of_core(ticks1[n] - ticks0[n], t1 - t0) for n in procs}
     f = float
-    logged, explained = attribution(tmpdir, tag, int(values["run_step_misses"]), rate)
-    prs = [json.loads(probe_out.with_suffix(f".cpu{c}.json").read_text()) for c in cpus()]
-    stalls = probe_stalls(tmpdir, tag)
-    in_window = [[max(a, t0), min(b, t1)] for a, b in stalls if b > t0 and a < t1]
-    return {
-        "logged_misses": logged, "machine_explained_misses": explained,
-        "raw_dir": str(tmpdir),
-        "probe_priority": min(pr["priority"] for pr in prs),
-        "probe_error": " ".join(pr.get("error", "") for pr in prs).strip(),
-        "machine_stalled_pct": 100.0 * length(in_window) / (t1 - t0),
-        "probe_cpu_pct": [bl.percent_of_core(t, pr["end_s"] - pr["start_s"])
-                          for t, pr in zip(probe_ticks, prs)],
+    out: dict = {"raw_dir": str(tmpdir)}
+    if probe:
+        logged, explained = attribution(tmpdir, tag, int(values["run_step_misses"]), rate)
+        prs = [json.loads(probe_out.with_suffix(f".cpu{c}.json").read_text()) for c in cpus()]
+        stalls = probe_stalls(tmpdir, tag)
+        in_window = [[max(a, t0), min(b, t1)] for a, b in stalls if b > t0 and a < t1]
+        out.update({
+            "logged_misses": logged, "machine_explained_misses": explained,
+            "probe_priority": min(pr["priority"] for pr in prs),
+            "probe_error": " ".join(pr.get("error", "") for pr in prs).strip(),
+            "machine_stalled_pct": 100.0 * length(in_window) / (t1 - t0),
+            "probe_cpu_pct": [bl.percent_of_core(t, pr["end_s"] - pr["start_s"])
+                              for t, pr in zip(probe_ticks, prs)]})
+    return out | {
         "mode": mode, "rate_hz": rate, "rt_priority": rt, "executor": executor,
         "duration_s": f(values["run_steps"]) / rate, "steps": int(values["run_steps"]),
         "step_misses": int(values["run_step_misses"]),
@@ -447,6 +449,9 @@ def main() -> int:
     ap.add_argument("--floor-only", action="store_true", help="only the machine floor")
     ap.add_argument("--from-json", type=Path, default=None,
                     help="print the tables of an earlier --json file and exit")
+    ap.add_argument("--no-probe", action="store_true",
+                    help="no stall probes next to the runs (they take ~10 %% of each CPU and add "
+                         "latency); the attribution columns are then empty")
     ap.add_argument("--reattribute", type=Path, default=None, metavar="DIR",
                     help="with --from-json: recount the misses the machine explains from the "
                          "runs' miss logs and probe files in DIR (the run's temporary "
@@ -494,7 +499,7 @@ def main() -> int:
                 for rt in rts:
                     try:
                         r = run_case(watch, mode, rate, rt, args.duration, args.domain,
-                                     args.executor, tmpdir)
+                                     args.executor, tmpdir, probe=not args.no_probe)
                     except RuntimeError as exc:
                         print(f"| {mode} | {rate:g} | {rt or 'no'} | failed: "
                               f"{str(exc).splitlines()[0]} |", flush=True)
@@ -511,8 +516,9 @@ def main() -> int:
     print("# extra: " + "; ".join(
         f"{r['mode']} {r['rate_hz']:g} Hz rt {r['rt_priority']}: watchdog trips "
         f"{r['watchdog_trips']}, unanswered {r['unanswered']}, overruns {r['overruns']}, "
-        f"GPC mean step us {r['controller_mean_step_us']}, stall probe FIFO "
-        f"{r['probe_priority']} at {r['probe_cpu_pct']} % of a core each {r['probe_error']}"
+        f"GPC mean step us {r['controller_mean_step_us']}" + (
+            f", stall probe FIFO {r['probe_priority']} at {r['probe_cpu_pct']} % of a core each "
+            f"{r['probe_error']}" if "probe_priority" in r else ", no stall probe")
         for r in results))
     return 0
 
