@@ -25,7 +25,7 @@ Reference handling. A message is resampled onto the controller sample times it c
 grid is the state stamps, t0 + k Ts), on demand, a chunk at a time; a step then only slices
 that table. Because the reference points sit on a global grid (gait_reference), any message
 covering [t, t+P Ts] gives the same numbers, bit for bit. In realtime a message that arrives
-while the loop runs is read in the slack right after the next command (see _on_reference).
+while the loop runs is taken in the slack after the next commands (see _on_reference).
 
 - lockstep (use_sim_time true): if no received message covers [t, t+P Ts] yet, the answer is
   deferred until one arrives (counted as "deferred"), so the command never depends on
@@ -224,7 +224,8 @@ class JointControllerNode(Node):
         self._writer = cv.RawCommandWriter(self.joint)
         self.last_command = 0.0
         self._segments: list[_Segment] = []
-        self._ref_backlog: bytes | JointTrajectory | None = None  # read after the next command
+        self._ref_backlog: bytes | JointTrajectory | None = None  # waiting to be read
+        self._ref_ready: cv.ReferenceSegment | None = None          # read, waiting for its table
         self._epoch_ns: int | None = None
         self._grid_offset_ns: int | None = None
         self._last_stamp_ns: int | None = None
@@ -321,33 +322,58 @@ class JointControllerNode(Node):
     def _on_reference(self, msg: bytes | JointTrajectory) -> None:
         """A reference, serialized (the subscription is raw) or a message.
 
-        Realtime, once stepping: kept as it came and read right after the next command went
-        out (``_take_backlog``), in the slack of that period. Reading it (~0.1-0.4 ms) when it
-        arrives could fall between a state and its command and make that step miss; the step
-        in between uses the previous message, which still covers it (the points sit on one
-        global grid, so the numbers are the same). Lockstep and before the first state: read
-        at once."""
+        Realtime, once stepping: kept as it came and taken in two stages, read (and checked),
+        then resampled, each right after a command of this controller, in the slack of that
+        period, and only after every other command it sends (odd or even ones, by joint), so
+        that two controllers in one process never both spend a period's slack on it. Doing it
+        (~0.1-0.4 ms per controller) when it arrives could fall between a state and its
+        command and make that step miss. The steps in between use the previous message, which
+        still covers them (the points sit on one global grid: the numbers are the same).
+        Lockstep and before the first state: taken at once."""
         if self.lockstep or not self._started:
             self._accept_reference(msg)
             return
-        if self._ref_backlog is not None:   # two references within one period: the older now
-            self._accept_reference(self._ref_backlog)
+        self._take_backlog()   # an older one still waiting: finish it now
         self._ref_backlog = msg
 
     def _take_backlog(self) -> None:
+        """Finish the waiting reference, if any, at once."""
         msg, self._ref_backlog = self._ref_backlog, None
         if msg is not None:
-            self._accept_reference(msg)
+            self._ref_ready = self._read_reference(msg)
+        seg, self._ref_ready = self._ref_ready, None
+        if seg is not None:
+            self._add_segment(seg)
+
+    def _backlog_stage(self) -> None:
+        """One stage of the waiting reference, after a command in this controller's turn."""
+        if self.answered % 2 != self.joint_index % 2:
+            return
+        if self._ref_backlog is not None:
+            msg, self._ref_backlog = self._ref_backlog, None
+            self._ref_ready = self._read_reference(msg)
+        elif self._ref_ready is not None:
+            seg, self._ref_ready = self._ref_ready, None
+            self._add_segment(seg)
 
     def _accept_reference(self, msg: bytes | JointTrajectory) -> None:
         """Read, check and store one reference message (refused: counted and reported)."""
+        seg = self._read_reference(msg)
+        if seg is not None:
+            self._add_segment(seg)
+
+    def _read_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
+        """The message as arrays, or None when refused (counted and reported)."""
         try:
-            seg = cv.read_trajectory_raw(msg, JOINTS) if isinstance(msg, bytes) else \
+            return cv.read_trajectory_raw(msg, JOINTS) if isinstance(msg, bytes) else \
                 cv.read_trajectory(msg, JOINTS)
         except cv.MessageError as exc:
             self.bad_references += 1
             self.last_error = f"reference refused: {exc}"
-            return
+            return None
+
+    def _add_segment(self, seg: cv.ReferenceSegment) -> None:
+        """Interpolate a read reference and lay out its table; answer a deferred state."""
         if self._epoch_ns is None:
             self._epoch_ns = seg.start_ns
         t_s = (seg.times_ns - self._epoch_ns).astype(np.float64) * 1e-9
@@ -481,7 +507,8 @@ class JointControllerNode(Node):
             self.controller.reset(y)
             self._hold_y = y
             self._started = True
-        if self._ref_backlog is not None and self._covering(stamp) is None:
+        if (self._ref_backlog is not None or self._ref_ready is not None) and \
+                self._covering(stamp) is None:
             self._take_backlog()   # the waiting message is needed now
         w = self._window(stamp)
         if w is None:
@@ -530,8 +557,8 @@ class JointControllerNode(Node):
         self._step_time_sum += dt
         if dt > self._step_time_max:
             self._step_time_max = dt
-        if self._ref_backlog is not None:
-            self._take_backlog()
+        if self._ref_backlog is not None or self._ref_ready is not None:
+            self._backlog_stage()
         if self._diag_due:
             self.publish_diagnostics()
 

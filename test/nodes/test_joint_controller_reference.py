@@ -48,8 +48,8 @@ def test_refused_reference_is_reported_and_a_good_one_is_used(graph, P) -> None:
 
 
 def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
-    """While stepping in realtime a new reference waits until the next command went out (it
-    is read in that period's slack, not between a state and its command)."""
+    """While stepping in realtime a new reference is taken after the next commands, in their
+    periods' slack (never between a state and its command), in two stages on the hip's turns."""
     from sensor_msgs.msg import JointState
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
                                       parameter_overrides=P()))
@@ -74,9 +74,21 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     second.points[-1].positions[0] = 0.25   # another message (same grid)
     ref_pub.publish(second)
     assert graph.spin_until(lambda: ctl._ref_backlog is not None, 5.0)
-    assert len(ctl._segments) == 1          # waiting for the next command
-    state(2)
-    assert ctl._ref_backlog is None and len(ctl._segments) == 2
+    assert len(ctl._segments) == 1          # waiting for the next commands
+    # Two stages (read, then resample), each after a command in the hip's turn (even
+    # commands: the knee takes the odd ones); the commands in between use the first message.
+    stages = []
+    for k in range(2, 8):
+        state(k)
+        stages.append((ctl._ref_backlog is None, ctl._ref_ready is not None,
+                       len(ctl._segments)))
+        if len(ctl._segments) == 2:
+            break
+    # After the command of state(k) the hip has answered k + 1 states: its turn when even.
+    # state(2): 3, waits; state(3): 4, read; state(4): 5, waits; state(5): 6, resampled, in use.
+    assert stages == [(False, False, 1), (True, True, 1), (True, True, 1), (True, False, 2)], \
+        stages
+    assert ctl._ref_backlog is None and ctl._ref_ready is None
     assert ctl.bad_references == 0
 
 
