@@ -32,7 +32,6 @@ nothing, reports the reason on ``/diagnostics`` (ERROR) and in the log, and exit
 
 from __future__ import annotations
 
-import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
