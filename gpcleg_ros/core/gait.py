@@ -289,6 +289,7 @@ class HermiteSpline:
             raise ValueError("hermite_resample: t_points must be strictly increasing")
         self.t = t
         self._q0 = q[:1]
+        self._q_end = q[-1]
         self._h = h
         if t.size > 1:
             # Each interval's cubic in powers of s in [0, 1] (evaluated in Horner form):
@@ -316,7 +317,13 @@ class HermiteSpline:
         np.clip(i, 0, t.size - 2, out=i)
         s = ((tc - t[i]) / self._h[i])[:, None]
         c = self._coef[i]                                            # (n, 4, j)
-        return c[:, 0] + s * (c[:, 1] + s * (c[:, 2] + s * c[:, 3])), held
+        q = c[:, 0] + s * (c[:, 1] + s * (c[:, 2] + s * c[:, 3]))
+        # At and beyond the last point the cubic's value at s = 1 is the end position only to
+        # rounding: hold the end position itself (bit for bit; s = 0 is exact by itself).
+        end = tc >= t[-1]
+        if end.any():
+            q[end] = self._q_end
+        return q, held
 
 
 def hermite_resample(t_points: np.ndarray, q_points: np.ndarray, dq_points: np.ndarray,

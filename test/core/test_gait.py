@@ -9,6 +9,7 @@ from gpcleg_ros.core.gait import (
     DEFAULT_STRIDE_TIME_S,
     GaitDataError,
     GaitReference,
+    HermiteSpline,
     hermite_resample,
 )
 
@@ -164,6 +165,24 @@ def test_hermite_resample_exact_on_cubics():
     np.testing.assert_allclose(q, cubic(tq), atol=1e-12)
     # Passes through the points.
     np.testing.assert_allclose(hermite_resample(tp, cubic(tp), dcubic(tp), tp)[0], cubic(tp), atol=1e-13)
+
+
+def test_hermite_spline_is_exact_at_its_points_and_holds_the_ends_bit_for_bit():
+    """At every point time the interpolation returns that point's positions exactly, and
+    before / after the points the first / last positions themselves (not a cubic evaluated
+    at s = 1, which is the end position only to rounding): random points, 200 draws."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        m = int(rng.integers(2, 12))
+        tp = np.cumsum(rng.uniform(0.001, 0.05, m)) + rng.uniform(-5.0, 5.0)
+        qp, dqp = rng.normal(0.0, 1.0, (m, 2)), rng.normal(0.0, 5.0, (m, 2))
+        spline = HermiteSpline(tp, qp, dqp)
+        q, held = spline(tp)
+        np.testing.assert_array_equal(q, qp)
+        assert not held.any()
+        q, held = spline(np.array([tp[0] - 1.0, tp[-1] + 1e-9, tp[-1] + 10.0]))
+        np.testing.assert_array_equal(q, qp[[0, -1, -1]])
+        assert held.all()
 
 
 def test_hermite_resample_holds_outside_and_validates():
