@@ -445,7 +445,12 @@ def test_garbage_commands_are_rejected_with_reasons_and_never_reach_the_plant(
         _, message, values = watch.drive("hip")
         assert int(values["rejected_commands"]) == want  # each one counted, exactly
         assert reason in values["last_rejection"], values["last_rejection"]
-        assert message.startswith("commands rejected: ")
+        # The drive's message reports the rejection, unless a watchdog trip outranks it: this
+        # VM stops for up to 150 ms at times (bench/RESULTS.md), longer than the watchdog's
+        # 10 periods, and the plant then rightly shows the safe state (ERROR over WARN).
+        tripped = values["safe_state"] == "true" and int(values["watchdog_trips"]) > 0
+        assert message.startswith("commands rejected: ") or \
+            (tripped and message.startswith("safe state (watchdog)")), (message, values)
     # A malformed stamp: rejected too, with its own reason.
     msg = JointState(name=["hip"], effort=[1.0])
     msg.header.stamp.sec = 1
