@@ -17,6 +17,8 @@
 # for that node alone (and the controller would convert with another motor than the plant's).
 /**:
   ros__parameters:
+    # The controllers answer states of the plant alone (writer pinning, nodes/pinned_input.py).
+    state_writers: [leg_plant]
     hip_motor.rotor_inertia_kgm2: 3.33e-06           # 33.3 g cm^2
     hip_motor.viscous_friction_Nms: 5.677657224963043e-06   # Kt I0 / w0 (assumption)
     hip_motor.torque_constant_NmA: 0.0206
@@ -38,6 +40,10 @@
 
 leg_plant:
   ros__parameters:
+    # Writer pinning (nodes/pinned_input.py): the only nodes that may drive each joint; the
+    # first of them to send a valid command is pinned, any other writer is refused (ERROR).
+    hip_command_writers: [gpc_hip, pid_hip, identifier]
+    knee_command_writers: [gpc_knee, pid_knee, identifier]
     rate_hz: 1000.0
     timing_mode: realtime
     command_mode: torque

@@ -393,7 +393,8 @@ class ReferenceSegment:
         return int(self.times_ns[0]) <= t0_ns and t1_ns <= int(self.times_ns[-1])
 
 
-def read_trajectory(msg: JointTrajectory, joints: Sequence[str]) -> ReferenceSegment:
+def read_trajectory(msg: JointTrajectory, joints: Sequence[str], exact: bool = False
+                    ) -> ReferenceSegment:
     """Validate a reference JointTrajectory and return it as arrays; raises MessageError.
 
     Rules: ``joint_names`` contains every expected joint once (any order); at least 2 points;
@@ -401,6 +402,11 @@ def read_trajectory(msg: JointTrajectory, joints: Sequence[str]) -> ReferenceSeg
     strictly increasing; the stamp is a well-formed Time.
     """
     names = list(msg.joint_names)
+    if exact and names != list(joints):
+        # A controller takes only its own layout: swapped or extra names are someone
+        # else's reference (or a mistake), never silently re-ordered.
+        raise MessageError(f"trajectory.joint_names = {names!r} must be exactly "
+                           f"{list(joints)!r}")
     if len(set(names)) != len(names):
         raise MessageError(f"trajectory.joint_names = {names!r} has duplicates")
     index = []
@@ -888,7 +894,8 @@ def _strided(buf: bytes, dtype: str, first: int, n: int, stride: int, width: int
                       strides=(stride, item))
 
 
-def read_trajectory_raw(buf: bytes, joints: Sequence[str]) -> ReferenceSegment:
+def read_trajectory_raw(buf: bytes, joints: Sequence[str], exact: bool = False
+                        ) -> ReferenceSegment:
     """read_trajectory for a serialized message (same rules, same error texts).
 
     Fast path: every point has the first point's layout (the case of every message
@@ -897,12 +904,12 @@ def read_trajectory_raw(buf: bytes, joints: Sequence[str]) -> ReferenceSegment:
     as for a message object.
     """
     try:
-        seg = _read_uniform(buf, joints)
+        seg = _read_uniform(buf, joints, exact)
     except (struct.error, UnicodeDecodeError, MessageError, ValueError):
         seg = None
     if seg is not None:
         return seg
-    return read_trajectory(decode_trajectory(buf), joints)  # type: ignore[arg-type]
+    return read_trajectory(decode_trajectory(buf), joints, exact)  # type: ignore[arg-type]
 
 
 def _views(buf: bytes, n: int, off: int, nn: int, counts: tuple[int, ...] | None = None
@@ -934,8 +941,11 @@ def _views(buf: bytes, n: int, off: int, nn: int, counts: tuple[int, ...] | None
     return both(1, "<f8", nn), both(3, "<f8", nn), both(8, "<i4", 2)
 
 
-def _read_uniform(buf: bytes, joints: Sequence[str]) -> ReferenceSegment | None:
+def _read_uniform(buf: bytes, joints: Sequence[str], exact: bool = False
+                  ) -> ReferenceSegment | None:
     header, names, n, off = _trajectory_head(buf)
+    if exact and list(names) != list(joints):
+        return None
     if n < 2 or len(set(names)) != len(names) or any(j not in names for j in joints):
         return None
     views = _views(buf, n, off, len(names))

@@ -20,12 +20,17 @@ rclpy's generic type error.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import difflib
 import math
+import os
+import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import yaml
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -315,7 +320,9 @@ class RuntimeUpdater:
     it (for example construct the new controller, then swap it in), and raise ``ValueError``
     (any subclass) to refuse; its text becomes the refusal reason. Parameters not in
     ``specs`` (``use_sim_time`` and others rclpy owns) pass through unless listed in
-    ``frozen``, which are refused at run time with a reason.
+    ``frozen``, which are refused at run time with a reason. A set to the value already in
+    force (after conversion: 100 and 100.0 are the same) changes nothing: not passed to
+    ``apply`` as changed, and when nothing else changed ``apply`` is not called at all.
     """
 
     def __init__(self, node: Node, specs: Iterable[Spec], values: Mapping[str, Any],
@@ -356,6 +363,8 @@ class RuntimeUpdater:
                 new[p.name] = spec.validate(p.value)
             except ParameterError as exc:
                 return self._refuse(str(exc))
+            if p.name in self._values and new[p.name] == self._values[p.name]:
+                continue  # the value already in force (after conversion): nothing changes
             changed.add(p.name)
         if not changed:
             return SetParametersResult(successful=True)
@@ -373,3 +382,275 @@ def describe(specs: Iterable[Spec]) -> list[tuple[str, str, str, str]]:
     for s in specs:
         rows.append((s.name, s.unit, _show(s.default), s.description))
     return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Parameter files: unknown keys, missing sections
+# --------------------------------------------------------------------------------------------
+#: Parameters rclpy declares on every node itself (and the prefix of its QoS overrides).
+RCLPY_PARAMETERS = frozenset({"use_sim_time", "start_type_description_service"})
+RCLPY_PREFIXES = ("qos_overrides.",)
+
+
+class ParameterFileError(ParameterError):
+    """A parameters file was refused (unknown key, unreadable YAML); the text says which key,
+    which file and section, and the nearest known names. A ParameterError, so every
+    executable exits with code 2 through the usual path."""
+
+    def __init__(self, message: str, *, name: str = "", path: str = "",
+                 suggestions: Sequence[str] = ()) -> None:
+        ValueError.__init__(self, message)
+        self.name = name
+        self.value = None
+        self.rule = message
+        self.path = path
+        self.suggestions = tuple(suggestions)
+
+
+@dataclass(frozen=True)
+class ParamsSection:
+    """One ``<node>: ros__parameters:`` section of a parameters file."""
+
+    path: str                 # the file, as given on the command line
+    name: str                 # the section name as written ("gpc_hip", "/**", "/ns/gpc_hip")
+    params: tuple[str, ...]   # its parameter names, nested maps flattened with "."
+
+    @property
+    def wildcard(self) -> bool:
+        return "*" in self.name
+
+    def applies_to(self, fqn: str) -> bool:
+        """Whether rcl gives this section to the node ``fqn`` (rclpy's own rule: a leading
+        "/" is added, then "/*" -> one name token, "/**" -> any number, full match)."""
+        name = self.name if self.name.startswith("/") else "/" + self.name
+        return re.fullmatch(name.replace("/*", r"(/\w+)"), fqn) is not None
+
+
+def _flatten(prefix: str, body: Any, out: list[str]) -> None:
+    if isinstance(body, dict) and body:
+        for k, v in body.items():
+            _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
+    elif prefix:
+        out.append(prefix)
+
+
+def read_params_file(path: str | os.PathLike[str]) -> list[ParamsSection]:
+    """The sections of a ROS 2 parameters file (nested namespaces joined with "/"), or
+    ParameterFileError naming the file when it cannot be read or parsed."""
+    p = str(path)
+    try:
+        with open(p, encoding="utf-8") as f:
+            doc = yaml.safe_load(f)
+    except OSError as exc:
+        raise ParameterFileError(f"parameters file '{p}' cannot be read: {exc.strerror or exc}",
+                                 path=p) from None
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        text = " ".join(str(exc).split())
+        raise ParameterFileError(f"parameters file '{p}' is not valid YAML: {text}",
+                                 path=p) from None
+    if doc is None:
+        return []
+    if not isinstance(doc, dict):
+        raise ParameterFileError(f"parameters file '{p}': expected a mapping of node sections "
+                                 f"('<node>: ros__parameters: ...'), got a "
+                                 f"{type(doc).__name__}", path=p)
+    sections: list[ParamsSection] = []
+
+    def walk(names: list[str], body: Any) -> None:
+        if not isinstance(body, dict):
+            return
+        for key, value in body.items():
+            if key == "ros__parameters":
+                out: list[str] = []
+                _flatten("", value, out)
+                sections.append(ParamsSection(p, "/".join(names), tuple(out)))
+            else:
+                walk(names + [str(key).strip("/")] if str(key) != "/" else names, value)
+
+    for key, value in doc.items():
+        key = str(key)
+        walk([key.rstrip("/")] if key.startswith("/") else [key], value)
+    return sections
+
+
+def params_files_in_args(args: Sequence[str] | None) -> list[str]:
+    """``--params-file PATH`` values of an argument list, in order (ROS arguments only: after
+    ``--ros-args``, up to ``--``)."""
+    out: list[str] = []
+    ros = False
+    items = list(args or [])
+    i = 0
+    while i < len(items):
+        a = items[i]
+        if a == "--ros-args":
+            ros = True
+        elif a == "--":
+            ros = False
+        elif ros and a == "--params-file" and i + 1 < len(items):
+            out.append(items[i + 1])
+            i += 1
+        i += 1
+    return out
+
+
+class _RcutilsAllocator(ctypes.Structure):
+    _fields_ = [("allocate", ctypes.c_void_p), ("deallocate", ctypes.c_void_p),
+                ("reallocate", ctypes.c_void_p), ("zero_allocate", ctypes.c_void_p),
+                ("state", ctypes.c_void_p)]
+
+
+_RCL: tuple[Any, Any] | None = None
+
+
+def _rcl_libs() -> tuple[Any, Any]:
+    """librcl and librcutils as rclpy loaded them (by soname, so the very same objects)."""
+    global _RCL
+    if _RCL is None:
+        import rclpy.impl.implementation_singleton  # noqa: F401  (loads rcl first)
+        rcl = ctypes.CDLL("librcl.so")
+        ut = ctypes.CDLL("librcutils.so")
+        rcl.rcl_arguments_get_param_files_count.argtypes = [ctypes.c_void_p]
+        rcl.rcl_arguments_get_param_files_count.restype = ctypes.c_int
+        rcl.rcl_arguments_get_param_files.argtypes = [
+            ctypes.c_void_p, _RcutilsAllocator,
+            ctypes.POINTER(ctypes.POINTER(ctypes.c_void_p))]
+        rcl.rcl_arguments_get_param_files.restype = ctypes.c_int
+        ut.rcutils_get_default_allocator.restype = _RcutilsAllocator
+        _RCL = (rcl, ut)
+    return _RCL
+
+
+def context_params_files(context: Any) -> list[str]:
+    """The ``--params-file`` paths given to ``rclpy.init(args=..., context=context)``.
+
+    rclpy keeps no copy of the arguments (``Context`` has none, ``Context.init`` hands them
+    to rcl), and its C extension exposes no accessor, so this asks rcl itself through its
+    public C API: ``rcl_arguments_get_param_files`` on the context's global arguments.
+    ``context.handle.pointer`` is the ``rcl_context_t *`` and ``global_arguments`` is that
+    struct's first member (rcl/context.h), so the pointer is also the ``rcl_arguments_t *``.
+    Raises OSError/AttributeError/RuntimeError when that is not possible (the caller then
+    checks what it can without the files)."""
+    rcl, ut = _rcl_libs()
+    handle = context.handle
+    if handle is None:
+        raise RuntimeError("context is not initialised")
+    with handle:
+        ptr = handle.pointer
+        n = rcl.rcl_arguments_get_param_files_count(ptr)
+        if n <= 0:
+            return []
+        alloc = ut.rcutils_get_default_allocator()
+        files = ctypes.POINTER(ctypes.c_void_p)()
+        if rcl.rcl_arguments_get_param_files(ptr, alloc, ctypes.byref(files)) != 0:
+            raise RuntimeError("rcl_arguments_get_param_files failed")
+    free = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(alloc.deallocate)
+    out = []
+    for i in range(n):
+        out.append(ctypes.string_at(files[i]).decode())
+        free(files[i], alloc.state)
+    free(ctypes.cast(files, ctypes.c_void_p), alloc.state)
+    return out
+
+
+def _nearest(name: str, names: Iterable[str]) -> list[str]:
+    return difflib.get_close_matches(name, sorted(set(names)), n=3, cutoff=0.6)
+
+
+def _is_rclpy_name(name: str) -> bool:
+    return name in RCLPY_PARAMETERS or name.startswith(RCLPY_PREFIXES)
+
+
+def check_parameter_files(node: Node, own: Iterable[str], known: Iterable[str], *,
+                          cli_args: Sequence[str] | None = None,
+                          use_global_arguments: bool = True,
+                          files: Sequence[str] | None = None) -> list[str]:
+    """Refuse parameter-file keys that nothing uses; report a node without a section.
+
+    ``own``: the names the node declares; ``known``: every parameter name of every node of
+    the package (rclpy's own are added to both). The files are those of the context
+    (``rclpy.init(args=...)``, see :func:`context_params_files`) when ``use_global_arguments``,
+    then the node's ``cli_args`` (the constructor's), unless ``files`` is given.
+
+    - a key in a section that names this node exactly (``gpc_hip``, ``/gpc_hip``,
+      ``/ns/gpc_hip``) must be one of ``own``;
+    - a key in a wildcard section that reaches it (``/**``, ``/*``, ``/**/gpc_hip``) must be
+      one of ``known`` (such a section reaches every node, and each declares only what it
+      uses: the plant both motors, a controller its joint's, so only a key no node knows is
+      an error);
+    - any other override (``-p name:=value``, constructor ``parameter_overrides``) must be
+      one of ``known`` too.
+
+    Raises ParameterFileError listing every offending key with its file, section and nearest
+    names. Returns the warnings (also logged): a node given parameters files none of which
+    has a section of its own.
+    """
+    own_set = set(own) | set(RCLPY_PARAMETERS)
+    known_set = set(known) | own_set
+    fqn = node.get_fully_qualified_name()
+    problems: list[tuple[str, str, list[str]]] = []  # (name, text, suggestions)
+    seen_keys: set[str] = set()
+    if files is None:
+        files = []
+        if use_global_arguments:
+            try:
+                files += context_params_files(node.context)
+            except (OSError, AttributeError, RuntimeError, ValueError) as exc:
+                node.get_logger().warning(
+                    f"cannot read the --params-file list of the context ({exc}): parameter "
+                    "files given to rclpy.init are checked only against every node's names")
+        files += params_files_in_args(cli_args)
+    all_sections: list[ParamsSection] = []
+    for path in files:
+        all_sections += read_params_file(path)
+    own_found = False
+    for sec in all_sections:
+        if not sec.applies_to(fqn):
+            continue
+        exact = not sec.wildcard
+        own_found = own_found or exact
+        for key in sec.params:
+            seen_keys.add(key)
+            if _is_rclpy_name(key) or key in (own_set if exact else known_set):
+                continue
+            where = f"section '{sec.name}' of {sec.path}"
+            if exact:
+                sugg = _nearest(key, own_set)
+                why = f"node {fqn} has no such parameter"
+                if key in known_set:
+                    why += " (another gpcleg_ros node has: wrong section?)"
+            else:
+                sugg = _nearest(key, known_set)
+                why = f"no gpcleg_ros node has such a parameter (a '{sec.name}' section " \
+                      "reaches every node)"
+            problems.append((key, f"parameter '{key}' in {where} is unknown: {why}", sugg))
+    overrides = getattr(node, "_parameter_overrides", {}) or {}
+    for key in overrides:
+        if key in seen_keys or _is_rclpy_name(key) or key in known_set:
+            continue
+        problems.append((key, f"parameter '{key}' (given as an override: -p {key}:=..., or "
+                              f"parameter_overrides) is unknown: no gpcleg_ros node has such a "
+                              f"parameter", _nearest(key, known_set)))
+    if problems:
+        lines = []
+        for _key, text, sugg in problems:
+            hint = ("; nearest known names: " + ", ".join(f"'{s}'" for s in sugg)) if sugg \
+                else "; no known name is close (see the README's Parameters tables)"
+            lines.append(text + hint)
+        raise ParameterFileError("\n  ".join(lines), name=problems[0][0],
+                                 path=next((f for f in files), ""),
+                                 suggestions=problems[0][2])
+    warnings: list[str] = []
+    if files and not own_found:
+        names = [s.name for s in all_sections]
+        wild = [s.name for s in all_sections if s.wildcard and s.applies_to(fqn)]
+        node_name = node.get_name()
+        near = _nearest(node_name, [n.lstrip("/") for n in names if "*" not in n])
+        text = (f"no section for '{node_name}' in {', '.join(files)} (sections: "
+                f"{', '.join(dict.fromkeys(names)) or 'none'}"
+                + (f"; nearest: {', '.join(repr(n) for n in near)}" if near else "")
+                + "): running on defaults"
+                + (f" and the {', '.join(repr(w) for w in dict.fromkeys(wild))} section"
+                   if wild else ""))
+        warnings.append(text)
+        node.get_logger().warning(text)
+    return warnings

@@ -26,7 +26,7 @@ polynomials ``K_GPC = [s0, s1, s2, r1, r2]`` (see :meth:`GpcDesign.rst`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
@@ -301,20 +301,74 @@ class GpcDesign:
         gamma = float(self.su[0])
         return -self.sy.copy(), -(1.0 - gamma), -gamma
 
-    def closed_loop_poles(self) -> np.ndarray:
-        """Poles of the nominal closed loop (model in the loop), for stability checks."""
-        # R(z^-1) Delta u = -S y + ..., with R = T + z^-1 su(z^-1), S = sy(z^-1).
+    def closed_loop_poles(self, plant: SisoModel | None = None) -> np.ndarray:
+        """Poles (z-plane, complex) of the linear closed loop: this design's GPC + I on
+        ``plant`` (default: the design's own model), unsaturated, at the design's sample time.
+
+        GPC part: ``R Delta u_gpc = -S y`` (+ reference terms), with ``R = T + z^-1 su(z^-1)``
+        and ``S = sy(z^-1)`` (the law of :class:`GpcIController` multiplied through by T).
+        Integral compensator in parallel: ``Delta u_i = ki Ts z^-1 (w - y)`` (forward Euler, the
+        integral used at t holds the errors up to t-1). Plant ``A y = z^-1 B u`` with
+        ``u = u_gpc + u_i``. Eliminating u gives the characteristic polynomial in z^-1
+
+            ``R A Delta + z^-1 B S + z^-2 ki Ts B R``
+
+        whose roots in z are returned. With ki = 0 it is the GPC's loop alone.
+        """
+        carima = self.carima if plant is None else discretize_zoh(plant, self.params.sample_time_s)
         r = np.zeros(max(len(self.t_poly), len(self.su) + 1))
         r[: len(self.t_poly)] += self.t_poly
         r[1 : 1 + len(self.su)] += self.su
         r_delta = np.convolve(r, [1.0, -1.0])
-        char = _poly_add(np.convolve(self.carima.a, r_delta), np.concatenate(([0.0], np.convolve(self.carima.b, self.sy))))
+        char = _poly_add(np.convolve(carima.a, r_delta),
+                         np.concatenate(([0.0], np.convolve(carima.b, self.sy))))
+        ki_ts = self.params.ki_Nm_per_rad_s * self.params.sample_time_s
+        if ki_ts != 0.0:
+            char = _poly_add(char, np.concatenate(([0.0, 0.0], ki_ts * np.convolve(carima.b, r))))
         return np.roots(char)
 
     @property
     def preview_samples(self) -> int:
         """Future reference samples the law uses: w(t+1) .. w(t+N2)."""
         return self.params.n2
+
+
+def check_closed_loop_stable(
+    design: GpcDesign | GpcParams,
+    model: SisoModel | None = None,
+    sample_time_s: float | None = None,
+    max_abs_pole: float = 1.0 - 1e-6,
+) -> np.ndarray:
+    """Poles of the designed linear loop (GPC + I on the joint's SISO model, see
+    :meth:`GpcDesign.closed_loop_poles`), or ValueError when one has ``|z| >= max_abs_pole``.
+
+    ``design``: a built design (``model``: the plant to close the loop on, default the design's
+    model), or GpcParams with ``model`` required (built here; ``sample_time_s`` replaces the
+    params' if given). The message names the tuning (ki, lambda, n1, n2, nu, t_filter), the
+    model, the sample time and the largest pole magnitude. The default margin 1e-6 refuses
+    loops so close to the unit circle that rounding decides their stability.
+    """
+    if isinstance(design, GpcParams):
+        if model is None:
+            raise ValueError("check_closed_loop_stable: GpcParams need a model")
+        params = design if sample_time_s is None else replace(design, sample_time_s=sample_time_s)
+        built, plant = GpcDesign.build(model, params), model
+    else:
+        built, plant = design, (design.model if model is None else model)
+        if sample_time_s is not None and sample_time_s != design.params.sample_time_s:
+            raise ValueError(f"check_closed_loop_stable: sample_time_s = {sample_time_s!r} differs "
+                             f"from the design's {design.params.sample_time_s!r}")
+    poles = built.closed_loop_poles(plant)
+    worst = float(np.max(np.abs(poles))) if len(poles) else 0.0
+    if not worst < max_abs_pole:  # also refuses NaN
+        p = built.params
+        raise ValueError(
+            f"GPC closed loop is unstable: largest |pole| = {worst:.6g} >= {max_abs_pole!r} "
+            f"with ki = {p.ki_Nm_per_rad_s!r}, lambda = {p.lambda_!r}, n1 = {p.n1}, n2 = {p.n2}, "
+            f"nu = {p.nu}, t_filter = {tuple(p.t_filter)!r} on model (a, b, c) = "
+            f"({plant.inertia_kgm2!r}, {plant.damping_Nms!r}, {plant.stiffness_Nm!r}) at "
+            f"sample_time_s = {p.sample_time_s!r}")
+    return poles
 
 
 def _pad(p: np.ndarray, n: int) -> np.ndarray:
@@ -348,6 +402,9 @@ class ControlOutput:
     saturated: bool
     u_feedback: float
     u_integral: float
+    #: Non-empty when the controller found a non-finite internal value after this step and
+    #: reset itself (names the value; the command then holds the last good one, see step()).
+    reset_reason: str = ""
 
 
 class JointController(Protocol):
@@ -394,18 +451,66 @@ class GpcIController:
         self._duf[:] = 0.0
         self._u_gpc = float(u)
         self._u_i = 0.0
+        self._y_last = float(y_rad)  # last measured angle, rad
+        self._u_last = float(u)  # last command before feedforward, N m
 
     @property
     def integral(self) -> float:
         """Integral compensator state, N m."""
         return self._u_i
 
+    def take_over(self, old: GpcIController) -> None:
+        """Continue from ``old``'s signal memory: a run-time retune replacing ``old`` (same
+        joint, same sample time) by this controller, without a bump in the command.
+
+        Same T polynomial and history lengths (a change of lambda, horizons, Nu, ki, limits or
+        model coefficients): the filtered angle history ``y/T``, the filtered increment history
+        ``du/T``, the GPC's remembered command and the integrator are copied; they mean the
+        same for both designs, so the first command differs from what ``old`` would have sent
+        only by the change of the law's gains. Different T: the GPC's remembered command and the
+        integrator (not filtered by T) are copied, and the histories restart at rest at the
+        last angle (as :meth:`reset`): the raw past they came from is not kept. Changing T on
+        a moving leg bumps the command in any case: at 1 kHz on the knee (T 0.975^3 -> 0.95^2,
+        mid-swing, sensor noise on) histories rebuilt exactly from the whole raw past still
+        gave a 47 N m step, the restart 78 N m, against a p99 step of 3.4 N m. Change T at rest.
+        The integrator and the remembered command are then bounded as in :meth:`step`.
+        Raises TypeError for another controller type, ValueError for another sample time.
+        """
+        if not isinstance(old, GpcIController):
+            raise TypeError(f"take_over: old is a {type(old).__name__}, expected GpcIController "
+                            "(use reset(y, u) across controller types)")
+        if old.sample_time_s != self.sample_time_s:
+            raise ValueError(f"take_over: old sample_time_s = {old.sample_time_s!r} differs from "
+                             f"{self.sample_time_s!r}: the signal memory is per sample")
+        same_t = old._t.shape == self._t.shape and bool(np.all(old._t == self._t))
+        if same_t and old._yf.shape == self._yf.shape and old._duf.shape == self._duf.shape:
+            self._yf[:] = old._yf
+            self._duf[:] = old._duf
+        else:
+            # The raw past the filtered histories came from is not kept, so they cannot be
+            # rebuilt for the new T: restart them at rest at the last angle, as reset() does.
+            self.reset(old._y_last, old._u_gpc)
+        lo, hi = self.params.u_min, self.params.u_max  # the bounds of step()
+        self._u_gpc = min(max(old._u_gpc, lo - (hi - lo)), hi + (hi - lo))
+        self._u_i = min(max(old._u_i, lo), hi)
+        self._y_last = old._y_last
+        self._u_last = old._u_last
+
     def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
              limits: tuple[float, float] | None = None) -> ControlOutput:
         """One sample: measured angle ``y_rad`` (rad), reference ``w_rad`` (N2+1,) rad,
         feedforward ``u_ff`` N m. ``limits``: (lo, hi) N m, this sample's command range in
         place of (``params.u_min``, ``params.u_max``), e.g. what a voltage-limited drive can
-        deliver at the joint's speed; saturation and anti-windup act against it."""
+        deliver at the joint's speed; saturation and anti-windup act against it.
+
+        State guards: the integrator is clamped to (lo, hi) and the GPC's remembered command to
+        that range widened by its width on each side, so no finite input, however absurd, winds
+        them up. If any
+        internal value is non-finite after the step (a NaN in the histories, an overflow), the
+        controller resets itself from ``y_rad`` holding its last good command before
+        feedforward (``reset(y_rad, u_last)``), returns that command plus ``u_ff`` within
+        (lo, hi) and names the value in ``reset_reason``.
+        """
         p = self.params
         u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
         kw = float(self._k @ w_rad[p.n1 : p.n2 + 1])
@@ -418,6 +523,8 @@ class GpcIController:
         nt = len(self._t_tail)
         yf[1:] = yf[:-1]
         yf[0] = y_rad - float(self._t_tail @ yf[1 : nt + 1]) if nt else y_rad
+        # sy and su cover every entry of yf and duf (padded with zeros, and 0 * NaN = NaN):
+        # a non-finite entry anywhere makes `free` non-finite, which the guard below sees.
         free = float(self._sy @ yf) + float(self._su @ self._duf)
         du = kw - free
         u_fb = self._u_gpc + du
@@ -432,16 +539,65 @@ class GpcIController:
             u_fb = u_sat - self._u_i - u_ff
             if (u_total > u_max and err > 0) or (u_total < u_min and err < 0):
                 u_i_next = self._u_i
-        du_applied = u_fb - self._u_gpc
-        self._u_gpc = u_fb
+        # Hard bounds (beyond the anti-windup above, which only freezes) so that no finite input
+        # winds the state to absurd values: the integral within the command range (an integral
+        # beyond it is wind-up whatever its cause); the GPC's remembered command within that
+        # range widened by its width on each side, so that it can still cancel an integral and
+        # a feedforward anywhere in the range (clamping it to the range itself would leave the
+        # loop without authority while the integral sits at the opposite limit). Neither binds
+        # in normal operation. Written so that a NaN fails both tests and passes through;
+        # conditional expressions cost a third of min/max calls.
+        width = u_max - u_min
+        u_mem = u_fb
+        if u_mem < u_min - width:
+            u_mem = u_min - width
+        elif u_mem > u_max + width:
+            u_mem = u_max + width
+        u_i_mem = u_i_next
+        if u_i_mem < u_min:
+            u_i_mem = u_min
+        elif u_i_mem > u_max:
+            u_i_mem = u_max
+        du_applied = u_mem - self._u_gpc
+        self._u_gpc = u_mem
         # duf(t) = du(t) - sum_i t_i duf(t-i): shift so duf[0] is the newest (t-1 next step).
         duf = self._duf
         acc = du_applied - float(self._t_tail @ duf[:nt]) if nt else du_applied
         duf[1:] = duf[:-1]
         duf[0] = acc
         u_i_now = self._u_i
-        self._u_i = u_i_next
+        self._u_i = u_i_mem
+        # One finiteness test for the whole state (free: yf and the old duf; acc: the new
+        # duf[0]), the values before the bounds (an Inf clamped to a limit is still a fault)
+        # and the command. A sum of finite values can overflow only near 1e308, which is as
+        # unusable as an Inf.
+        if not math.isfinite(free + acc + u_fb + u_i_next + u_sat):
+            return self._recover(y_rad, u_ff, u_min, u_max, u_fb, u_i_next)
+        self._y_last = y_rad
+        self._u_last = u_sat - u_ff
         return ControlOutput(u=u_sat, saturated=saturated, u_feedback=u_fb, u_integral=u_i_now)
+
+    def _recover(self, y_rad: float, u_ff: float, u_min: float, u_max: float, u_fb: float,
+                 u_i: float) -> ControlOutput:
+        """Reset after a non-finite state: name what was non-finite (``u_fb``, ``u_i``: the
+        remembered command and the integral before their bounds), restart from ``y_rad`` with
+        the last good command, and return that command (plus ``u_ff``) within limits."""
+        bad = [f"{name}[{i}] = {v!r}" for name, arr in (("yf", self._yf), ("duf", self._duf))
+               for i, v in enumerate(arr.tolist()) if not math.isfinite(v)]
+        bad += [f"{name} = {v!r}" for name, v in (("u_gpc", u_fb), ("u_i", u_i))
+                if not math.isfinite(v)]
+        what = ", ".join(bad[:4]) + (f" and {len(bad) - 4} more" if len(bad) > 4 else "")
+        if not what:
+            what = "the command (overflow beyond float range)"
+        u_hold = self._u_last
+        u = min(max(u_hold + u_ff, u_min), u_max)
+        if not math.isfinite(u):  # infinite limits and an absurd feedforward
+            u = min(max(u_hold, u_min), u_max)
+        self.reset(y_rad, u_hold)
+        reason = (f"GPC state not finite ({what}): reset from y = {y_rad!r} rad, holding "
+                  f"u = {u_hold!r} N m before feedforward")
+        return ControlOutput(u=u, saturated=u != u_hold + u_ff, u_feedback=u_hold, u_integral=0.0,
+                             reset_reason=reason)
 
 
 def reference_feedforward(

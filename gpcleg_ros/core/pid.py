@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpcleg_ros.core.gpc import ControlOutput
+from gpcleg_ros.core.gpc import ControlOutput, SisoModel, discretize_zoh
 
 
 @dataclass(frozen=True)
@@ -66,12 +66,54 @@ class PidController:
         self._d = 0.0
         self._e_prev: float | None = None
         self._bumpless_u: float | None = None if u is None else float(u)
+        self._u_last = 0.0 if u is None else float(u)  # last command before feedforward, N m
+
+    @property
+    def integral(self) -> float:
+        """Integrator state, N m."""
+        return self._i
+
+    def take_over(self, old: PidController) -> None:
+        """Continue from ``old`` after a run-time retune (same joint, same sample time).
+
+        Copied: the previous error (the derivative's memory) and the derivative filter's output
+        as a filtered error rate, ``d / kd`` in rad/s, rescaled to this kd (exact when
+        n_filter is unchanged: the filter state is proportional to kd). The integrator then
+        absorbs the change of the proportional and derivative parts at the last error, so the
+        command continues where ``old`` left it (the classical bumpless parameter change,
+        Astrom & Hagglund, "PID Controllers: Theory, Design, and Tuning", 2nd ed., ISA 1995):
+        ``i = i_old + (kp_old - kp) e_prev + (d_old - d)``, clamped to this controller's
+        limits. Raises TypeError for another controller type, ValueError for another sample
+        time.
+        """
+        if not isinstance(old, PidController):
+            raise TypeError(f"take_over: old is a {type(old).__name__}, expected PidController "
+                            "(use reset(y, u) across controller types)")
+        if old.sample_time_s != self.sample_time_s:
+            raise ValueError(f"take_over: old sample_time_s = {old.sample_time_s!r} differs from "
+                             f"{self.sample_time_s!r}: the signal memory is per sample")
+        p, po = self.params, old.params
+        self._e_prev = old._e_prev
+        self._u_last = old._u_last
+        self._bumpless_u = old._bumpless_u  # old not stepped since reset(y, u): carry that
+        rate = old._d / po.kd if po.kd > 0.0 else 0.0  # filtered de/dt, rad/s
+        self._d = p.kd * rate
+        i = old._i
+        if old._e_prev is not None:
+            i += (po.kp - p.kp) * old._e_prev + (old._d - self._d)
+        self._i = min(max(i, p.u_min), p.u_max)
 
     def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
              limits: tuple[float, float] | None = None) -> ControlOutput:
         """One sample: ``w_rad[0]`` is w(t) in rad. Returns the saturated command in N m.
         ``limits``: (lo, hi) N m, this sample's command range in place of (``params.u_min``,
-        ``params.u_max``); saturation and the conditional integration act against it."""
+        ``params.u_max``); saturation and the conditional integration act against it.
+
+        State guards: the integrator is clamped to (lo, hi), the derivative part to that range
+        widened by its width on each side. If the integrator, the derivative state or the command is non-finite after the step, the controller resets itself from
+        ``y_rad`` holding its last good command before feedforward (``reset(y_rad, u_last)``),
+        returns that plus ``u_ff`` within (lo, hi), and names the value in ``reset_reason``.
+        """
         p = self.params
         u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
         w0 = float(w_rad[0])
@@ -80,9 +122,19 @@ class PidController:
                              f"u_ff = {u_ff!r} (state unchanged)")
         e = w0 - y_rad
         e_prev = e if self._e_prev is None else self._e_prev
-        self._d = self._pole * self._d + p.kd * p.n_filter * (e - e_prev)
+        d_raw = self._pole * self._d + p.kd * p.n_filter * (e - e_prev)
+        # Hard bound on the derivative part, as on the GPC's remembered command: the range
+        # widened by its width on each side (never binds unless the output saturates anyway);
+        # an absurd finite reference would otherwise leave an echo decaying only as pole^k.
+        width = u_max - u_min
+        d = d_raw
+        if d < u_min - width:
+            d = u_min - width
+        elif d > u_max + width:
+            d = u_max + width
+        self._d = d
         self._e_prev = e
-        u_fb = p.kp * e + self._d
+        u_fb = p.kp * e + d
         if self._bumpless_u is not None:
             self._i = self._bumpless_u - u_fb
             self._bumpless_u = None
@@ -93,7 +145,77 @@ class PidController:
         # Forward Euler: the integral used now holds errors up to t-1.
         if not (saturated and ((u_total > u_max and e > 0) or (u_total < u_min and e < 0))):
             self._i += p.ki * p.sample_time_s * e
+        # Hard bound: an integral beyond the command range is wind-up whatever its cause
+        # (a NaN fails both tests and reaches the finiteness test below).
+        i = self._i
+        if i < u_min:
+            self._i = u_min
+        elif i > u_max:
+            self._i = u_max
+        # the values before their bounds: a clamped Inf is still a fault
+        if not math.isfinite(i + d_raw + u):
+            return self._recover(y_rad, u_ff, u_min, u_max, i, d_raw)
+        self._u_last = u - u_ff
         return ControlOutput(u=u, saturated=saturated, u_feedback=u_fb, u_integral=i_now)
+
+    def _recover(self, y_rad: float, u_ff: float, u_min: float, u_max: float,
+                 i: float, d: float) -> ControlOutput:
+        """Reset after a non-finite state (``i``, ``d``: the integral and the derivative part
+        before their bounds); see :meth:`step`."""
+        bad = [f"{name} = {v!r}" for name, v in (("integral", i), ("derivative", d))
+               if not math.isfinite(v)]
+        what = ", ".join(bad) or "the command (overflow beyond float range)"
+        u_hold = self._u_last
+        u = min(max(u_hold + u_ff, u_min), u_max)
+        if not math.isfinite(u):
+            u = min(max(u_hold, u_min), u_max)
+        self.reset(y_rad, u_hold)
+        reason = (f"PID state not finite ({what}): reset from y = {y_rad!r} rad, holding "
+                  f"u = {u_hold!r} N m before feedforward")
+        return ControlOutput(u=u, saturated=u != u_hold + u_ff, u_feedback=u_hold, u_integral=0.0,
+                             reset_reason=reason)
+
+
+def pid_closed_loop_poles(params: PidParams, model: SisoModel) -> np.ndarray:
+    """Poles (z-plane) of the PID on ``model`` (ZOH-discretised at ``params.sample_time_s``
+    with :func:`~gpcleg_ros.core.gpc.discretize_zoh`), linear and unsaturated.
+
+    ``C(z) = kp + ki Ts / (z - 1) + kd N (z - 1) / (z - p)``, ``p = 1 - N Ts`` (module
+    docstring), plant ``H(z) = (b0 z + b1) / (z^2 + a1 z + a2)``: the characteristic
+    polynomial is ``(z - 1)(z - p) A(z) + [kp (z - 1)(z - p) + ki Ts (z - p) + kd N (z - 1)^2] B(z)``.
+    """
+    params.validate()
+    c = discretize_zoh(model, params.sample_time_s)
+    ts, n = params.sample_time_s, params.n_filter
+    z1 = np.array([1.0, -1.0])
+    zf = np.array([1.0, -(1.0 - n * ts)])
+    if params.ki == 0.0:
+        # No integral action: the integrator's (z - 1) cancels from C(z) (its state stays 0
+        # whatever happens); kept, it would be a pole on the unit circle and refuse a P(D).
+        den_c = zf
+        num_c = np.polyadd(params.kp * zf, params.kd * n * z1)
+    else:
+        den_c = np.convolve(z1, zf)
+        num_c = np.polyadd(np.polyadd(params.kp * den_c, params.ki * ts * zf),
+                           params.kd * n * np.convolve(z1, z1))
+    char = np.polyadd(np.convolve(den_c, c.a), np.convolve(num_c, c.b))
+    return np.roots(char)
+
+
+def check_pid_closed_loop_stable(params: PidParams, model: SisoModel,
+                                 max_abs_pole: float = 1.0 - 1e-6) -> np.ndarray:
+    """:func:`pid_closed_loop_poles`, or ValueError naming kp, ki, kd, n_filter, the model,
+    the sample time and the largest pole magnitude when one has ``|z| >= max_abs_pole``."""
+    poles = pid_closed_loop_poles(params, model)
+    worst = float(np.max(np.abs(poles)))
+    if not worst < max_abs_pole:
+        raise ValueError(
+            f"PID closed loop is unstable: largest |pole| = {worst:.6g} >= {max_abs_pole!r} with "
+            f"kp = {params.kp!r}, ki = {params.ki!r}, kd = {params.kd!r}, n_filter = "
+            f"{params.n_filter!r} on model (a, b, c) = ({model.inertia_kgm2!r}, "
+            f"{model.damping_Nms!r}, {model.stiffness_Nm!r}) at sample_time_s = "
+            f"{params.sample_time_s!r}")
+    return poles
 
 
 # Section 4 of the paper. The sample time is not stated; the paper's GPC gains are valid only

@@ -76,10 +76,15 @@ from rosbags.interfaces import (
 
 from gpcleg_ros.bagio import STANDARD_TOPIC_TYPES, STORAGES, BagError, BagWriter
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.guard import CallbackGuard
 
 DEFAULT_TOPICS: tuple[str, ...] = ("/joint_states", "/motor_states", "/gait_reference",
                                    "/hip/command", "/knee/command", "/diagnostics")
 RELIABILITY_CHOICES = ("auto", "reliable", "best_effort")
+#: Every parameter BagRecorderNode declares (the parameters-file check knows them from here).
+PARAMETER_NAMES = ("topics", "topic_types", "output", "storage", "bag_version",
+                   "flush_period_s", "chunk_size_bytes", "fsync", "queue_depth", "reliability",
+                   "discovery_period_s", "status_period_s")
 
 #: The project's publisher QoS per standard topic (nodes/common.py): what to subscribe with
 #: before a publisher is seen (reliability and durability; the depth is ``queue_depth``).
@@ -157,6 +162,9 @@ class BagRecorderNode(Node):
         self._reliability = str(p("reliability", "auto").value)
         discovery = float(p("discovery_period_s", 0.5).value)
         status = float(p("status_period_s", 1.0).value)
+        # A parameters-file key nothing uses, or no section of its own (ParameterFileError
+        # is a ValueError: main exits 2).
+        common.check_parameter_files(self, PARAMETER_NAMES, kwargs)
 
         # Validate before creating anything on disk.
         if not self._topics or any(not t.startswith("/") for t in self._topics):
@@ -194,17 +202,20 @@ class BagRecorderNode(Node):
         self._flushed_total = 0
         self._closed = False
 
+        # Every callback through the guard (nodes/guard.py): reported, never the process's end.
+        self.guard = CallbackGuard(self)
         self._status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10) \
             if status > 0.0 else None
         self._discover()
         # Housekeeping runs on the steady clock: with use_sim_time the sim clock may not have
         # started (or may be paused), and a flush must still happen.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(discovery, self._discover, clock=steady)
+        wrap = self.guard.wrap
+        self.create_timer(discovery, wrap("discovery timer", self._discover), clock=steady)
         if self._flush_period > 0.0:
-            self.create_timer(self._flush_period, self.flush, clock=steady)
+            self.create_timer(self._flush_period, wrap("flush timer", self.flush), clock=steady)
         if status > 0.0:
-            self.create_timer(status, self._publish_status, clock=steady)
+            self.create_timer(status, wrap("status timer", self._publish_status), clock=steady)
         self.get_logger().info(f"recording {self._topics} to {self.output} ({storage})")
 
     # ------------------------------------------------------------------ subscriptions
@@ -307,8 +318,9 @@ class BagRecorderNode(Node):
         dur = self._durability_for(topic, pubs) if durability is None else durability
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self._depth, reliability=rel,
                          durability=dur)
-        sub = self.create_subscription(cls, topic, lambda data, t=topic: self._on_message(t, data),
-                                       qos, raw=True)
+        sub = self.create_subscription(
+            cls, topic, self.guard.wrap(topic, lambda data, t=topic: self._on_message(t, data)),
+            qos, raw=True)
         self._subs[topic] = (sub, rel, dur)
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -330,10 +342,14 @@ class BagRecorderNode(Node):
         st = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self.get_name()}: bag",
                               hardware_id=str(self.output),
                               message=f"recording {self.total} messages")
+        if self.guard.active():
+            st.level = DiagnosticStatus.ERROR
+            st.message = f"callback error: {self.guard.last_error}; {st.message}"
         st.values = [KeyValue(key=t, value=str(c)) for t, c in self.counts.items()]
         st.values += [KeyValue(key="total", value=str(self.total)),
                       KeyValue(key="flushed", value=str(self._flushed_total)),
-                      KeyValue(key="subscribed", value=",".join(sorted(self._subs)))]
+                      KeyValue(key="subscribed", value=",".join(sorted(self._subs))),
+                      KeyValue(key="callback_errors", value=str(self.guard.total))]
         msg = DiagnosticArray(status=[st])
         msg.header.stamp = self.get_clock().now().to_msg()
         self._status_pub.publish(msg)
@@ -368,6 +384,10 @@ def format_counts(output: Path, counts: dict[str, int]) -> str:
 
 def main(args: Sequence[str] | None = None) -> int:
     """``ros2 run gpcleg_ros bag_recorder --ros-args -p output:=DIR ...``"""
+    bad_file = common.check_params_files_readable(list(sys.argv if args is None else args))
+    if bad_file is not None:
+        print(f"bag_recorder: error: {bad_file}", file=sys.stderr)
+        return 2
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop: list[int] = []
 

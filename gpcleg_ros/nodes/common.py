@@ -23,12 +23,14 @@ fast path); on the wire they are ordinary messages of their types.
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import rclpy
 from rclpy.clock import Clock, ClockType
@@ -40,7 +42,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.task import Future
 from rclpy.timer import Timer
 
-from gpcleg_ros.parameters import ParameterError, Spec, choice, floating
+from gpcleg_ros import parameters
+from gpcleg_ros.parameters import RCLPY_PARAMETERS, ParameterError, Spec, choice, floating
 
 JOINT_STATES_TOPIC = "/joint_states"
 MOTOR_STATES_TOPIC = "/motor_states"
@@ -82,6 +85,56 @@ def common_specs(diagnostics_period_s: float = 1.0) -> list[Spec]:
              "period of the /diagnostics status (wall clock)", floating(gt=0.0), unit="s",
              read_only=True),
     ]
+
+
+@functools.lru_cache(maxsize=1)
+def package_parameter_names() -> frozenset[str]:
+    """Every parameter name some node of this package declares, listed statically from the
+    nodes' spec functions (both joints of both controllers), plus rclpy's own.
+
+    A wildcard ("/**") section of a parameters file reaches every node and each node declares
+    only what it uses (the plant both motors, a controller its joint's motor, gait_reference
+    none), so a key there is an error only when no node knows it: this is that set."""
+    from gpcleg_ros.core.leg import JOINTS
+    from gpcleg_ros.nodes.bag_recorder import PARAMETER_NAMES as BAG_RECORDER_PARAMETERS
+    from gpcleg_ros.nodes.gait_reference import gait_reference_specs
+    from gpcleg_ros.nodes.gpc_controller import gpc_specs
+    from gpcleg_ros.nodes.identifier import identifier_specs
+    from gpcleg_ros.nodes.joint_controller import controller_common_specs, joint_spec
+    from gpcleg_ros.nodes.leg_plant import leg_plant_specs
+    from gpcleg_ros.nodes.pid_controller import pid_specs
+    specs = leg_plant_specs() + gait_reference_specs() + identifier_specs()
+    for j in JOINTS:
+        specs += [joint_spec(j)] + controller_common_specs(j) + gpc_specs(j) + pid_specs(j)
+    return frozenset({s.name for s in specs} | set(BAG_RECORDER_PARAMETERS) | RCLPY_PARAMETERS)
+
+
+def check_parameter_files(node: Node, own: Iterable[str] | Iterable[Spec],
+                          node_kwargs: Mapping[str, Any] | None = None) -> list[str]:
+    """Check the parameters files that reach ``node`` (parameters.check_parameter_files):
+    refuse (ParameterFileError, exit code 2) a key nothing uses, warn when the node has no
+    section of its own. ``own``: the node's specs or parameter names; ``node_kwargs``: the
+    keyword arguments the node was built with (its ``cli_args``, ``use_global_arguments``).
+    The warnings are also kept as ``node.params_file_warnings``."""
+    kw = node_kwargs or {}
+    names = [s.name if isinstance(s, Spec) else str(s) for s in own]
+    warnings = parameters.check_parameter_files(
+        node, names, package_parameter_names(), cli_args=kw.get("cli_args"),
+        use_global_arguments=kw.get("use_global_arguments", True))
+    node.params_file_warnings = warnings  # type: ignore[attr-defined]
+    return warnings
+
+
+def check_params_files_readable(ros_args: Sequence[str]) -> str | None:
+    """The error text for the first ``--params-file`` of ``ros_args`` that cannot be read or
+    parsed as YAML (naming the file), else None. Run before ``rclpy.init``, whose own error
+    for a bad file is an RCLError traceback."""
+    for path in parameters.params_files_in_args(ros_args):
+        try:
+            parameters.read_params_file(path)
+        except ParameterError as exc:
+            return str(exc)
+    return None
 
 
 def steady_timer(node: Node, period_s: float, callback: Callable[[], None]) -> Timer:
@@ -271,7 +324,15 @@ def spin_factories(factories: Sequence[Callable[[], Node]], opts: argparse.Names
         except RealtimePriorityError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 3
-    rclpy.init(args=ros_args)
+    bad_file = check_params_files_readable(ros_args)
+    if bad_file is not None:
+        print(f"error: {bad_file}", file=sys.stderr)
+        return 2
+    try:
+        rclpy.init(args=ros_args)
+    except RuntimeError as exc:  # rclpy's RCLError: arguments rcl refuses
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
     nodes: list[Node] = []
     executor = None
     try:

@@ -45,6 +45,7 @@ from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S, SIDES, GaitDataError, GaitReference
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.guard import CallbackGuard
 from gpcleg_ros.parameters import (ParameterError, Spec, choice, declare, float_list,
                                    floating, integer, string, to_dataclass)
 
@@ -111,6 +112,7 @@ class GaitReferenceNode(Node):
                          **kwargs)
         self._specs = gait_reference_specs()
         values = declare(self, self._specs)
+        common.check_parameter_files(self, self._specs, kwargs)  # unknown keys, no section
         cfg = to_dataclass(GaitReferenceConfig, self._specs, values)
         self.cfg = cfg
         try:
@@ -151,20 +153,23 @@ class GaitReferenceNode(Node):
         self._max_cost_s = 0.0
         self._last_now_ns = 0
 
+        # Every callback through the guard (nodes/guard.py): reported, never the process's end.
+        self.guard = CallbackGuard(self)
         if self.lockstep:
             self.origin_ns = 0
             self._clock_sub = self.create_subscription(Clock, common.CLOCK_TOPIC,
-                                                       self._on_clock, common.CLOCK_QOS,
-                                                       raw=True)
+                                                       self.guard.wrap("/clock", self._on_clock),
+                                                       common.CLOCK_QOS, raw=True)
             self.publish_for(0)
         else:
             now = self.get_clock().now().nanoseconds
             self.origin_ns = (now // self._spacing_ns) * self._spacing_ns
             self._timer = common.steady_timer(self, 1.0 / cfg.publish_rate_hz,
-                                              self._on_timer)
+                                              self.guard.wrap("publish timer", self._on_timer))
             self.publish_for(now)
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
-                                               self.publish_diagnostics)
+                                               self.guard.wrap("diagnostics timer",
+                                                               self.publish_diagnostics))
 
     # -- grid sampling ---------------------------------------------------------------------
     def _block(self, b: int) -> tuple[np.ndarray, np.ndarray]:
@@ -234,16 +239,18 @@ class GaitReferenceNode(Node):
         now = self.get_clock().now().nanoseconds
         ahead = (self.coverage_end_ns - now) * 1e-9 if self.coverage_end_ns is not None else 0.0
         level = cv.OK if ahead >= self.cfg.horizon_s or self.lockstep else cv.WARN
+        message = "publishing" if level == cv.OK else "coverage ahead below horizon_s"
+        if self.guard.active():
+            level, message = cv.ERROR, f"callback error: {self.guard.last_error}; {message}"
         st = cv.diagnostic_status(
-            f"{self.get_name()}: gait reference", level,
-            "publishing" if level == cv.OK else "coverage ahead below horizon_s",
+            f"{self.get_name()}: gait reference", level, message,
             {"mode": "lockstep" if self.lockstep else "realtime",
              "source": self.gait.source, "published": self.published,
              "points_per_message": self.n_points,
              "point_spacing_s": self.cfg.point_spacing_s,
              "coverage_ahead_s": ahead, "horizon_s": self.cfg.horizon_s,
              "last_publish_cost_ms": self._last_cost_s * 1e3,
-             "max_publish_cost_ms": self._max_cost_s * 1e3},
+             "max_publish_cost_ms": self._max_cost_s * 1e3, **self.guard.values()},
             hardware_id="gait_reference")
         self._diag_pub.publish(cv.diagnostic_array(max(now, 0), [st]))
 

@@ -25,10 +25,15 @@ import numpy as np
 from rclpy.parameter import Parameter
 
 from gpcleg_ros.core.gpc import PAPER_GPC, GpcIController, GpcParams, SisoModel, \
-    feedforward_command
+    check_closed_loop_stable, feedforward_command
 from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.joint_controller import JointControllerNode
 from gpcleg_ros.parameters import ParameterError, Spec, float_list, floating, integer
+
+
+#: A design with a longer horizon (samples) is built off the control path at run time
+#: (nodes/design_worker.py).
+SLOW_DESIGN_N2 = 150
 
 
 def gpc_specs(joint: str) -> list[Spec]:
@@ -95,6 +100,14 @@ class GpcControllerNode(JointControllerNode):
             raise ParameterError("model/GPC design", {
                 "model": [model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm],
                 "n1": n1, "n2": n2, "nu": nu, "lambda": values["lambda"]}, str(exc)) from None
+        try:
+            # The designed loop must be stable on the joint's own model before it may run
+            # (a ki of 1e12 designs fine and drives the joint from stop to stop).
+            check_closed_loop_stable(ctl.design)
+        except ValueError as exc:
+            raise ParameterError("ki/lambda/n1/n2/nu/t_filter", {
+                "ki": values["ki"], "lambda": values["lambda"], "n1": n1, "n2": n2, "nu": nu,
+                "t_filter": list(values["t_filter"])}, str(exc)) from None
         # The feedforward data travel with the controller they belong to, so a run-time swap
         # changes both at once.
         ctl.ff_phi = np.array(phi, dtype=float) if phi else None  # type: ignore[attr-defined]
@@ -102,6 +115,13 @@ class GpcControllerNode(JointControllerNode):
         ctl.ff_phi_tuple = tuple(float(x) for x in phi) if phi else None  # type: ignore[attr-defined]
         ctl.ff_model = model  # type: ignore[attr-defined]
         return ctl
+
+    def slow_design(self, values: dict[str, Any]) -> bool:
+        # Measured (this machine): N2 = 100 takes 0.07 s, 300 0.47 s, 1000 4.8 s.
+        return values["n2"] > SLOW_DESIGN_N2
+
+    def preview_of(self, values: dict[str, Any]) -> int:
+        return int(values["n2"])
 
     def feedforward(self, w_both: np.ndarray) -> float:
         ctl = self.controller

@@ -52,6 +52,7 @@ from gpcleg_ros.core.excitation import DEFAULT_PLAN, paper_excitation, tracking_
 from gpcleg_ros.core.identification import IdentificationError, identify_from_arrays
 from gpcleg_ros.core.leg import JOINTS, PHI_NAMES
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.guard import CallbackGuard
 from gpcleg_ros.parameters import (ParameterError, Spec, boolean, choice, declare, floating,
                                    string, string_list, to_dataclass)
 
@@ -115,6 +116,7 @@ class IdentifierNode(Node):
         super().__init__(node_name, parameter_overrides=list(parameter_overrides or []), **kwargs)
         self._specs = identifier_specs()
         values = declare(self, self._specs)
+        common.check_parameter_files(self, self._specs, kwargs)  # unknown keys, no section
         values["push_to"] = tuple(n for n in values["push_to"] if n)
         self.config = to_dataclass(IdentifierConfig, self._specs, values)
         if self.config.mode == "bag" and not self.config.bag_path:
@@ -137,15 +139,19 @@ class IdentifierNode(Node):
                       for j in JOINTS]
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
                                                common.DIAGNOSTICS_QOS)
+        # Every callback through the guard (nodes/guard.py): reported, never the process's end.
+        self.guard = CallbackGuard(self)
+        wrap = self.guard.wrap
         self._diag_timer = common.steady_timer(self, self.config.diagnostics_period_s,
-                                               self.publish_diagnostics)
+                                               wrap("diagnostics timer", self.publish_diagnostics))
         self._tracking = None
         if self.config.mode == "experiment":
             self._state_sub = self.create_subscription(JointState, common.JOINT_STATES_TOPIC,
-                                                       self._on_state, common.STATE_SUB_QOS)
+                                                       wrap("/joint_states", self._on_state),
+                                                       common.STATE_SUB_QOS)
         else:
             # Identify once the executor spins, so errors reach /diagnostics and the future.
-            self._bag_timer = common.steady_timer(self, 0.01, self._identify_bag)
+            self._bag_timer = common.steady_timer(self, 0.01, wrap("bag", self._identify_bag))
 
     # ---- experiment ---------------------------------------------------------------------
     def _excitation(self, t_s: float, q: np.ndarray) -> np.ndarray:
@@ -302,6 +308,9 @@ class IdentifierNode(Node):
             if self._t0_ns is not None and self._records:
                 t = (self._records[-1][0] - self._t0_ns) * 1e-9
                 values["progress"] = f"{min(1.0, t / self.config.duration_s):.0%}"
+        if self.guard.active():
+            level, message = cv.ERROR, f"callback error: {self.guard.last_error}; {message}"
+        values.update(self.guard.values())
         status = cv.diagnostic_status(f"{self.get_name()}: identification", level, message, values)
         self._diag_pub.publish(cv.diagnostic_array(self.get_clock().now().nanoseconds, [status]))
 

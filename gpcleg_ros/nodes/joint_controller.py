@@ -66,9 +66,15 @@ from gpcleg_ros.core.actuator import (DEFAULT_MOTORS, DriveMode, MotorParams,
 from gpcleg_ros.core.gait import HermiteSpline
 from gpcleg_ros.core.gpc import JointController
 from gpcleg_ros.core.leg import JOINTS
+from gpcleg_ros.core.reference_check import (DEFAULT_MAX_POINT_SPACING_S, DEFAULT_MAX_SPAN_S,
+                                             DEFAULT_POSITION_MARGIN_RAD, ReferenceImplausible,
+                                             ReferenceLimits, check_reference)
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.design_worker import DesignWorker
+from gpcleg_ros.nodes.guard import CallbackGuard
+from gpcleg_ros.nodes.pinned_input import PinnedInput
 from gpcleg_ros.parameters import (Check, ParameterError, RuntimeUpdater, Spec, choice,
-                                   declare, floating, string)
+                                   declare, float_list, floating, string, string_list)
 
 
 @dataclass(frozen=True)
@@ -135,34 +141,122 @@ def motor_from(values: dict[str, Any], joint: str) -> MotorParams:
         raise ParameterError(f"{joint}_motor.*", kw, str(exc)) from None
 
 
-def joint_spec(default: str = "hip") -> Spec:
-    return Spec("joint", default, "joint this controller drives", choice(JOINTS),
-                read_only=True)
+def joint_spec(default: str | None = None) -> Spec:
+    """``joint``: no default of its own (a controller must not drive a joint by accident):
+    the node resolves it from the parameter or its name, :func:`resolve_joint`."""
+    return Spec("joint", default, "joint this controller drives; no default: set it, or name "
+                "the node after its joint (gpc_hip, pid_knee: the name contains exactly one of "
+                f"{', '.join(JOINTS)})", choice(JOINTS), read_only=True)
 
 
-def controller_common_specs(joint: str) -> list[Spec]:
-    """Parameters common to GPC and PID nodes (defaults per joint)."""
-    peak = DEFAULT_MOTORS[JOINTS.index(joint)].peak_torque_Nm
+def joint_named_by(node_name: str) -> str | None:
+    """The joint a node name names: the one of JOINTS it contains, when exactly one."""
+    found = [j for j in JOINTS if j in node_name]
+    return found[0] if len(found) == 1 else None
+
+
+def resolve_joint(node_name: str, given: Any = None) -> str:
+    """The controller's joint from the ``joint`` parameter (``given``, None when not set) and
+    the node name; ParameterError when neither names one, or when they disagree."""
+    named = joint_named_by(node_name)
+    if given is not None:
+        joint = joint_spec().validate(given)
+        if named is not None and named != joint:
+            raise ParameterError("joint", given, f"the node name '{node_name}' names the "
+                                 f"{named} joint: set joint to '{named}' or run the node under "
+                                 f"a name of the {joint} joint (-r __node:=...)")
+        return joint
+    if named is None:
+        raise ParameterError("joint", None, "must be set: no default, and the node name "
+                             f"'{node_name}' names no joint (it names one when it contains "
+                             f"exactly one of {list(JOINTS)!r}, e.g. gpc_hip); give -p "
+                             "joint:=hip|knee or -r __node:=gpc_<joint>")
+    return named
+
+
+def default_torque_limit(motor: MotorParams) -> float:
+    """Default |u_min_Nm|, |u_max_Nm|: the motor's peak joint torque, rounded to 1e-3 N m but
+    never above it."""
+    peak = motor.peak_torque_Nm
+    r = round(peak, 3)
+    return r if r <= peak else peak
+
+
+def controller_common_specs(joint: str, motor: MotorParams | None = None) -> list[Spec]:
+    """Parameters common to GPC and PID nodes (defaults per joint; the torque limits default
+    to +- the peak joint torque of ``motor``, the node's ``<joint>_motor``, else the
+    datasheet's)."""
+    peak = default_torque_limit(motor or DEFAULT_MOTORS[JOINTS.index(joint)])
     return [
         Spec("rate_hz", 100.0, "control rate; must equal the plant's (sample time 1/rate_hz)",
              floating(gt=0.0, le=100000.0), unit="Hz", read_only=True),
         Spec("command_mode", "torque", "what the command means: torque (N m) or voltage (V); "
              "must match the plant", choice([m.value for m in DriveMode]), read_only=True),
-        Spec("u_min_Nm", -round(peak, 3), "lower torque limit of the controller (anti-windup); "
-             "default: -(peak joint torque of the default actuator); voltage command mode also "
-             "limits to what the <joint>_motor can deliver at the measured speed",
-             floating(allow_inf=True), unit="N m"),
-        Spec("u_max_Nm", round(peak, 3), "upper torque limit of the controller (anti-windup); "
-             "default: peak joint torque of the default actuator; voltage command mode also "
-             "limits to what the <joint>_motor can deliver at the measured speed",
-             floating(allow_inf=True), unit="N m"),
+        Spec("u_min_Nm", -peak, "lower torque limit of the controller (anti-windup); "
+             "within +- the peak joint torque of the <joint>_motor (r Kt I_max), default its "
+             "negative; voltage command mode also limits to what the <joint>_motor can deliver "
+             "at the measured speed", floating(), unit="N m"),
+        Spec("u_max_Nm", peak, "upper torque limit of the controller (anti-windup); within "
+             "+- the peak joint torque of the <joint>_motor (r Kt I_max), default it; voltage "
+             "command mode also limits to what the <joint>_motor can deliver at the measured "
+             "speed", floating(), unit="N m"),
         Spec("reference_topic", common.REFERENCE_TOPIC, "reference input topic",
              string(nonempty=True), read_only=True),
         Spec("state_topic", common.JOINT_STATES_TOPIC, "joint state input topic",
              string(nonempty=True), read_only=True),
         Spec("command_topic", "", "command output topic (empty: /<joint>/command)",
              string(), read_only=True),
-    ] + motor_specs(joint) + common.common_specs()
+    ] + motor_specs(joint) + input_safety_specs() + common.common_specs()
+
+
+def input_safety_specs() -> list[Spec]:
+    """What a controller believes of its inputs: the state's writer and stamps, the gap that
+    re-initialises it, and the plausibility bounds of a reference (core.reference_check)."""
+    return [
+        Spec("state_writers", [""], "node names allowed to publish the states this controller "
+             "answers; the first of them whose valid state arrives is pinned, every other "
+             "writer is refused and reported (ERROR naming its node); [] or [''] = any (the "
+             "first valid writer is pinned); a restarted plant is re-pinned after state_gap_s",
+             string_list(nonempty=False, unique=False), read_only=True),
+        Spec("stamp_tolerance_s", 1.0, "a state stamped further than this from the node's "
+             "clock (ROS time; /clock in lockstep) is refused and counted", floating(
+                 gt=0.0, le=3600.0), unit="s"),
+        Spec("state_gap_s", 0.5, "a gap in the state stream longer than this (plant restart, "
+             "long stall) re-initialises the controller from the measured state",
+             floating(gt=0.0, le=60.0), unit="s"),
+        Spec("reference.position_margin_rad", DEFAULT_POSITION_MARGIN_RAD, "a reference point "
+             "beyond the joint limits by more than this is implausible: the whole message is "
+             "refused", floating(ge=0.0, le=1.0), unit="rad"),
+        Spec("reference.max_velocity_rad_s", [], "largest plausible reference speed [hip, "
+             "knee]; [] = the actuators' no-load speeds", float_list(
+                 length=(0, 2), element=floating(gt=0.0, le=1000.0)), unit="rad/s"),
+        Spec("reference.max_acceleration_rad_s2", [], "largest plausible reference "
+             "acceleration [hip, knee]; [] = 3 x what the drives' peak torques can produce",
+             float_list(length=(0, 2), element=floating(gt=0.0, le=1.0e5)), unit="rad/s^2"),
+        Spec("reference.max_point_spacing_s", DEFAULT_MAX_POINT_SPACING_S, "largest plausible "
+             "spacing of two reference points", floating(gt=0.0, le=10.0), unit="s"),
+        Spec("reference.max_span_s", DEFAULT_MAX_SPAN_S, "largest plausible time from the "
+             "first to the last point of one reference message", floating(gt=0.0, le=600.0),
+             unit="s"),
+    ]
+
+
+def reference_limits(values: dict[str, Any], joint: str, motor: MotorParams
+                     ) -> ReferenceLimits:
+    """The plausibility bounds from validated ``reference.*`` values (this joint's motor in
+    place of the datasheet's); ParameterError if the core refuses them."""
+    motors = list(DEFAULT_MOTORS)
+    motors[JOINTS.index(joint)] = motor
+    try:
+        return ReferenceLimits.from_leg(
+            margin_rad=values["reference.position_margin_rad"],
+            max_velocity_rad_s=values["reference.max_velocity_rad_s"] or None,
+            max_acceleration_rad_s2=values["reference.max_acceleration_rad_s2"] or None,
+            motors=motors, max_point_spacing_s=values["reference.max_point_spacing_s"],
+            max_span_s=values["reference.max_span_s"])
+    except ValueError as exc:
+        raise ParameterError("reference.*", {k: v for k, v in values.items()
+                                             if k.startswith("reference.")}, str(exc)) from None
 
 
 @dataclass
@@ -182,6 +276,18 @@ class _Segment:
 
 #: Reference table rows resampled at a time beyond what a step needs (JointControllerNode._fill).
 TABLE_CHUNK = 50
+#: A refused input or a re-initialisation stays on /diagnostics this long, s (wall clock).
+ALARM_HOLD_S = 2.0
+def _param_value(v: Any) -> Any:
+    """A validated value as rclpy takes it back (tuples as lists)."""
+    return list(v) if isinstance(v, tuple) else v
+
+
+#: Run-time parameters that change only how inputs are checked, not the controller.
+INPUT_PARAMETERS = frozenset({
+    "stamp_tolerance_s", "state_gap_s", "reference.position_margin_rad",
+    "reference.max_velocity_rad_s", "reference.max_acceleration_rad_s2",
+    "reference.max_point_spacing_s", "reference.max_span_s"})
 
 
 class JointControllerNode(Node):
@@ -196,13 +302,19 @@ class JointControllerNode(Node):
         if joint is not None:
             overrides.append(Parameter("joint", value=joint))
         super().__init__(node_name, parameter_overrides=overrides, **kwargs)
-        # The joint decides the other defaults (paper values per joint): declare it first.
-        joint_value = declare(self, [joint_spec()])["joint"]
+        # The joint decides the other defaults (paper values per joint): resolve it first,
+        # from the parameter (any source) or the node's name (after remapping); no default.
+        given = self._parameter_overrides.get("joint")
+        joint_value = resolve_joint(self.get_name(), None if given is None else given.value)
+        declare(self, [joint_spec(joint_value)])
         self.joint = joint_value
         self.joint_index = JOINTS.index(joint_value)
-        self._specs = [joint_spec()] + controller_common_specs(joint_value) + \
-            self.controller_specs(joint_value)
+        # The motor next: the torque limits default to its peak torque.
+        motor = motor_from(declare(self, motor_specs(joint_value)), joint_value)
+        self._specs = [joint_spec(joint_value)] + \
+            controller_common_specs(joint_value, motor) + self.controller_specs(joint_value)
         values = declare(self, self._specs)
+        common.check_parameter_files(self, self._specs, kwargs)  # unknown keys, no section
         self._check_limits(values)
         self.common = self._common_from(values)
         self.lockstep = common.uses_sim_time(self)
@@ -245,6 +357,19 @@ class JointControllerNode(Node):
         self.last_error = ""
         self.saturated_steps = 0
         self.period_mismatches = 0
+        self.bad_stamps = 0
+        self.implausible_references = 0
+        self.reinits = 0              # re-initialised from the measured state (gap, restart)
+        self.controller_resets = 0    # the core reset itself (a non-finite internal value)
+        self.last_reinit = ""
+        self._alarm_wall = -1.0       # monotonic time of the last input refusal, s
+        self._alarm_level = cv.OK
+        self._alarm_text = ""
+        self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
+        self._gap_ns = int(values["state_gap_s"] * 1e9)
+        self._ref_limits = reference_limits(values, self.joint, self._motor)
+        self._designer = DesignWorker()
+        self._reverting = False
         self._step_time_sum = 0.0
         self._step_time_max = 0.0
         self._held_since_diag = 0
@@ -256,15 +381,25 @@ class JointControllerNode(Node):
                                                common.DIAGNOSTICS_QOS)
         # Serialized too (conversions.read_trajectory_raw): ~50 us per reference instead of
         # ~350 us for building and reading the message object.
+        # Every callback goes through the guard (nodes/guard.py): an exception is reported and
+        # the input dropped, never the end of the process.
+        self.guard = CallbackGuard(self)
+        wrap = self.guard.wrap
         self._ref_sub = self.create_subscription(JointTrajectory, self.common.reference_topic,
-                                                 self._on_reference, common.REFERENCE_QOS,
-                                                 raw=True)
-        self._state_sub = self.create_subscription(JointState, self.common.state_topic,
-                                                   self._on_state, common.STATE_SUB_QOS,
-                                                   raw=True)
+                                                 wrap("reference", self._on_reference),
+                                                 common.REFERENCE_QOS, raw=True)
+        # The state input is pinned to one writer, the plant (nodes/pinned_input.py); it
+        # answers the newest state of a drain only, as the former depth-1 subscription did.
+        self._state_pin = PinnedInput(
+            self, JointState, self.common.state_topic, common.STATE_SUB_QOS,
+            self._on_pinned_state, allowed=tuple(v for v in values["state_writers"] if v),
+            on_foreign=self._on_foreign_state, wrap=wrap,
+            release_after_s=values["state_gap_s"], newest_only=True)
+        self._state_sub = self._state_pin.doorbell
+        self._state_gid: bytes | None = None
         self._diag_due = False
         self._diag_timer = common.steady_timer(self, self.common.diagnostics_period_s,
-                                               self._on_diag_timer)
+                                               wrap("diagnostics timer", self._on_diag_timer))
 
     # ---- subclass interface --------------------------------------------------------------
     def controller_specs(self, joint: str) -> list[Spec]:
@@ -288,6 +423,16 @@ class JointControllerNode(Node):
     # ---- parameters ----------------------------------------------------------------------
     @staticmethod
     def _check_limits(values: dict[str, Any]) -> None:
+        """Torque limits (start-up and every run-time set): within +- the peak joint torque of
+        the node's <joint>_motor, and u_min_Nm < u_max_Nm."""
+        joint = values["joint"]
+        peak = motor_from(values, joint).peak_torque_Nm
+        for name in ("u_min_Nm", "u_max_Nm"):
+            u = values[name]
+            if not abs(u) <= peak * (1.0 + 1e-9):
+                raise ParameterError(name, u, f"must be within +-{peak:.6g} N m, the peak joint "
+                                     f"torque of {joint}_motor (gear_ratio x "
+                                     "torque_constant_NmA x current_limit_A)")
         if not values["u_min_Nm"] < values["u_max_Nm"]:
             raise ParameterError("u_min_Nm", values["u_min_Nm"],
                                  f"must be < u_max_Nm = {values['u_max_Nm']!r}")
@@ -301,14 +446,90 @@ class JointControllerNode(Node):
                                      values["u_max_Nm"])
 
     def _apply_runtime(self, values: dict[str, Any], changed: frozenset[str]) -> None:
+        if self._reverting:
+            return   # a refused off-path design: the old controller never left
         self._check_limits(values)
-        new = self._build(values)  # raises ParameterError/ValueError: refused, old one stays
+        limits = reference_limits(values, self.joint, self._motor)
+        if changed <= INPUT_PARAMETERS:
+            # Only what the node believes of its inputs: the controller stays as it is.
+            self._set_input_rules(values, limits)
+            return
+        if self._designer.busy:
+            raise ParameterError(", ".join(sorted(changed)), {k: values[k] for k in changed},
+                                 "a design is being built off the control path: set it again "
+                                 "once that one is in force or refused (/diagnostics)")
+        self._check_horizon(self.preview_of(values))
+        if self.slow_design(values) and not self.lockstep:
+            # Built in a worker thread; the old controller runs until it is ready (poll in
+            # _answer). Lockstep builds it here: the run waits, and stays deterministic.
+            self._designer.submit(self._build, values, self._updater.values, changed)
+            self.get_logger().info(f"designing the new {self.kind} controller off the "
+                                   f"control path ({', '.join(sorted(changed))}); the current "
+                                   "one runs until it is ready")
+            return
+        self._swap_in(self._build(values), values, changed)  # raises: refused, old one stays
+
+    def _swap_in(self, new: JointController, values: dict[str, Any],
+                 changed: frozenset[str]) -> None:
         if self._started:
-            new.reset(self._last_y, self._last_u)
+            # Bumpless: the new design continues from the old one's signal memory (core
+            # take_over), not from rest, so the first command after the swap does not jump.
+            new.take_over(self.controller)
         self.controller = new
+        self._set_input_rules(values, reference_limits(values, self.joint, self._motor))
         self.common = self._common_from(values)
         self.on_controller_replaced(values)
         self.get_logger().info(f"new {self.kind} controller in use ({', '.join(sorted(changed))})")
+
+    def _poll_design(self) -> None:
+        """Swap in a design finished off the control path, or revert its parameters."""
+        job = self._designer.poll()
+        if job is None:
+            return
+        try:
+            new = job.future.result()
+            self._check_horizon(new.preview_samples)
+        except ValueError as exc:
+            self._alarm(cv.WARN, f"run-time change refused after its design: {exc}; "
+                        f"parameters {', '.join(sorted(job.changed))} set back")
+            self._reverting = True
+            try:
+                self.set_parameters([Parameter(k, value=_param_value(job.previous[k]))
+                                     for k in sorted(job.changed)])
+            finally:
+                self._reverting = False
+            return
+        self._swap_in(new, job.values, job.changed)
+
+    def slow_design(self, values: dict[str, Any]) -> bool:
+        """True when building from ``values`` takes long enough to go off the control path
+        (subclasses; default never)."""
+        return False
+
+    def preview_of(self, values: dict[str, Any]) -> int:
+        """Reference samples ahead that a controller built from ``values`` needs."""
+        return 0
+
+    def _set_input_rules(self, values: dict[str, Any], limits: ReferenceLimits) -> None:
+        self._ref_limits = limits
+        self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
+        self._gap_ns = int(values["state_gap_s"] * 1e9)
+        self._state_pin.release_after_s = values["state_gap_s"]
+
+    def _check_horizon(self, preview: int) -> None:
+        """Refuse a controller whose preview (samples) reaches past what the reference covers
+        ahead of now (realtime: it would hold the reference's end for good, every step
+        stale)."""
+        if not self._segments or self._last_stamp_ns is None:
+            return
+        ahead_ns = self._segments[-1].end_ns - self._last_stamp_ns
+        need_ns = preview * self._ts_ns
+        if need_ns > ahead_ns:
+            name = "n2" if self.kind == "gpc" else "preview"
+            raise ParameterError(name, preview,
+                                 f"the horizon {need_ns * 1e-9:g} s (N2 Ts) is longer than the "
+                                 f"reference covers ahead of now ({ahead_ns * 1e-9:g} s): "
+                                 "raise gait_reference horizon_s first")
 
     def on_controller_replaced(self, values: dict[str, Any]) -> None:
         """Hook for subclasses that keep derived state (e.g. feedforward)."""
@@ -365,12 +586,33 @@ class JointControllerNode(Node):
     def _read_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
         """The message as arrays, or None when refused (counted and reported)."""
         try:
-            return cv.read_trajectory_raw(msg, JOINTS) if isinstance(msg, bytes) else \
-                cv.read_trajectory(msg, JOINTS)
+            seg = cv.read_trajectory_raw(msg, JOINTS, exact=True) if isinstance(msg, bytes) \
+                else cv.read_trajectory(msg, JOINTS, exact=True)
         except cv.MessageError as exc:
             self.bad_references += 1
             self.last_error = f"reference refused: {exc}"
+            self._alarm(cv.WARN, self.last_error, log=self.bad_references == 1)
             return None
+        try:
+            # Plausible for this leg, or refused whole (the previous one stays in force);
+            # bounded positions, speeds and spacing also keep every later interpolation
+            # finite (core.reference_check).
+            check_reference((seg.times_ns - seg.times_ns[0]).astype(np.float64) * 1e-9,
+                            seg.positions, seg.velocities, self._ref_limits)
+            now = self.get_clock().now().nanoseconds
+            tol = self._stamp_tol_ns
+            if seg.end_ns < now - tol or seg.start_ns > now + tol:
+                raise ReferenceImplausible(
+                    f"its points span [{seg.start_ns * 1e-9:.3f}, {seg.end_ns * 1e-9:.3f}] s, "
+                    f"not within {tol * 1e-9:g} s of this node's clock ({now * 1e-9:.3f} s)")
+        except ReferenceImplausible as exc:
+            self.implausible_references += 1
+            self.last_error = f"reference refused (implausible): {exc}"
+            self._alarm(cv.WARN, self.last_error,
+                        log=self.implausible_references == 1 or
+                        self.implausible_references % 100 == 0)
+            return None
+        return seg
 
     def _add_segment(self, seg: cv.ReferenceSegment) -> None:
         """Interpolate a read reference and lay out its table; answer a deferred state."""
@@ -471,22 +713,77 @@ class JointControllerNode(Node):
         return w
 
     # ---- state -> command ----------------------------------------------------------------
-    def _on_state(self, msg: bytes | JointState) -> None:
-        """A state, serialized (the subscription is raw) or a message."""
+    def _on_pinned_state(self, data: bytes, _name: str, gid: bytes) -> bool:
+        """A state of the pinned (or a candidate) writer; True when it was valid."""
+        return self._on_state(data, gid)
+
+    def _on_foreign_state(self, name: str, count: int) -> None:
+        """A state from another writer than the pinned plant was refused."""
+        self._alarm(cv.ERROR, f"foreign writer '{name}' on {self.common.state_topic} refused "
+                    f"({count} messages); pinned to '{self._state_pin.pinned_node}'",
+                    log=count == 1 or count % 1000 == 0)
+
+    def _alarm(self, level: bytes, text: str, log: bool = True) -> None:
+        """An input was refused or the controller re-initialised: reported on /diagnostics
+        for ALARM_HOLD_S (WARN or ERROR), logged when ``log``."""
+        now = time.monotonic()
+        if level >= self._alarm_level or now - self._alarm_wall >= ALARM_HOLD_S:
+            self._alarm_level, self._alarm_text = level, text
+        self._alarm_wall = now
+        if log:
+            (self.get_logger().error if level == cv.ERROR else self.get_logger().warning)(text)
+            self._diag_due = True
+
+    def _reinit(self, reason: str) -> None:
+        """Forget the loop's past: the next state re-initialises the controller from the
+        measured angle (as at start-up)."""
+        self.reinits += 1
+        self.last_reinit = reason
+        self._last_stamp_ns = None
+        self._grid_offset_ns = None
+        self._pending = None
+        self._started = False
+        self._alarm(cv.WARN, f"re-initialised from the measured state: {reason}")
+
+    def _on_state(self, msg: bytes | JointState, gid: bytes | None = None) -> bool:
+        """A state, serialized (the subscription is raw) or a message; ``gid``: its writer.
+        True when it was valid (its writer may then be pinned)."""
         try:
             s = self._reader.read(msg) if isinstance(msg, bytes) else self._msg_reader.read(msg)
         except cv.MessageError as exc:
             self.bad_states += 1
             self.last_error = f"state refused: {exc}"
-            return
+            self._alarm(cv.WARN, self.last_error, log=self.bad_states == 1)
+            return False
         stamp = s.stamp_ns
+        now = self.get_clock().now().nanoseconds
+        if abs(stamp - now) > self._stamp_tol_ns:
+            # Refused before it can touch the loop: a state stamped far ahead would otherwise
+            # make every later real state look old.
+            self.bad_stamps += 1
+            self.last_error = (f"state refused: stamp {stamp * 1e-9:.6f} s is "
+                               f"{(stamp - now) * 1e-9:+.3f} s from this node's clock "
+                               f"(tolerance {self._stamp_tol_ns * 1e-9:g} s)")
+            self._alarm(cv.WARN, self.last_error,
+                        log=self.bad_stamps == 1 or self.bad_stamps % 1000 == 0)
+            return False
         last = self._last_stamp_ns
+        if gid is not None and self._state_gid is not None and gid != self._state_gid:
+            self._state_gid = gid
+            self._reinit("another /joint_states writer (a restarted plant?)")
+            last = None
+        elif last is not None and abs(stamp - last) > self._gap_ns:
+            self._reinit(f"gap of {(stamp - last) * 1e-9:+.3f} s in the state stream "
+                         f"(state_gap_s = {self._gap_ns * 1e-9:g})")
+            last = None
+        if gid is not None:
+            self._state_gid = gid
         if last is not None and stamp <= last:
             if stamp == last:
                 # The plant re-sent this state (a command got lost): same answer, no step.
                 self.duplicates += 1
                 self._cmd_pub.publish(self._writer.data)
-            return
+            return True
         y = float(s.position[self.joint_index])
         dq = float(s.velocity[self.joint_index])
         if self._grid_offset_ns is None:
@@ -498,10 +795,13 @@ class JointControllerNode(Node):
             if self._pending is None or self._pending[0] != stamp:
                 self.deferred += 1
             self._pending = (stamp, y, dq)
-            return
+            return True
         self._answer(stamp, y, dq)
+        return True
 
     def _answer(self, stamp: int, y: float, dq: float) -> None:
+        if self._designer.job is not None:
+            self._poll_design()
         t0 = time.perf_counter()
         if not self._started:
             self.controller.reset(y)
@@ -535,6 +835,11 @@ class JointControllerNode(Node):
             out = self.controller.step(y, w[:, j], u_ff)
         u = out.u
         saturated = out.saturated
+        if out.reset_reason:
+            # The core found a non-finite internal value and restarted from this angle.
+            self.controller_resets += 1
+            self._alarm(cv.ERROR, f"controller reset from the measured angle: "
+                        f"{out.reset_reason}")
         if self.voltage_mode:
             u = float(torque_to_voltage(self._motor, u, dq))
             vmax = self._motor.voltage_limit_V
@@ -562,6 +867,11 @@ class JointControllerNode(Node):
         if self._diag_due:
             self.publish_diagnostics()
 
+    def destroy_node(self) -> None:
+        self._designer.close()
+        self._state_pin.close()
+        super().destroy_node()
+
     # ---- diagnostics ---------------------------------------------------------------------
     @property
     def saturation_time_s(self) -> float:
@@ -579,6 +889,12 @@ class JointControllerNode(Node):
                 else "waiting for /joint_states and /gait_reference"
         if self._pending is not None:
             message = "waiting for a reference covering the horizon (lockstep)"
+        if time.monotonic() - self._alarm_wall < ALARM_HOLD_S:
+            level = max(level, self._alarm_level)
+            message = f"{self._alarm_text}; {message}"
+        if self.guard.active():
+            level, message = cv.ERROR, f"callback error: {self.guard.last_error}; {message}"
+        st = self._state_pin.stats
         values: dict[str, object] = {
             "joint": self.joint, "controller": self.kind,
             "mode": "lockstep" if self.lockstep else "realtime",
@@ -599,7 +915,17 @@ class JointControllerNode(Node):
             "parameter_refusals": self._updater.refusals,
             "last_parameter_refusal": self._updater.last_refusal,
             "last_error": self.last_error,
+            "bad_stamps": self.bad_stamps,
+            "implausible_references": self.implausible_references,
+            "reinits": self.reinits, "last_reinit": self.last_reinit,
+            "controller_resets": self.controller_resets,
+            "state_writer": self._state_pin.pinned_node, "state_writer_pins": st.pins,
+            "foreign_states_refused": st.refused_total,
+            "foreign_state_writers": ", ".join(f"{n}: {c}" for n, c in st.refused.items()),
+            "superseded_states": st.superseded,
+            "design_pending": self._designer.busy,
         }
+        values.update(self.guard.values())
         values.update(self.controller_summary())
         return cv.diagnostic_status(f"{self.get_name()}: {self.kind} {self.joint}", level,
                                     message, values, hardware_id=self.joint)

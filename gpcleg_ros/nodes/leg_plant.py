@@ -87,16 +87,33 @@ from gpcleg_ros.core.leg import JOINTS, LegParams
 from gpcleg_ros.core.plant import DEFAULT_SUBSTEP_S, LegPlant
 from gpcleg_ros.core.sensors import SensorParams
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.guard import CallbackGuard
+from gpcleg_ros.nodes.pinned_input import PinnedInput
 from gpcleg_ros.parameters import (ParameterError, RuntimeUpdater, Spec, boolean, choice,
                                    declare, float_list, floating, integer, string,
                                    string_list)
 
 TIMING_MODES = ("realtime", "lockstep")
+#: What a command from another writer than the pinned one does to its joint (writer pinning,
+#: nodes/pinned_input.py): refused and reported only, or also the joint to its safe state.
+FOREIGN_WRITER_ACTIONS = ("refuse", "safe")
+#: A foreign writer's joint status stays ERROR this long after its last refused message, s.
+FOREIGN_REPORT_S = 2.0
 #: Run statistics start this long after every expected joint first left the safe state.
 RUN_STATS_SETTLE_S = 1.0
 #: Commands beyond this multiple of the drive's range (peak torque or voltage limit) are
 #: treated as faults and rejected; up to it they are accepted and the drive saturates them.
 COMMAND_RANGE_MARGIN = 1.5
+#: Longest watchdog time, s (watchdog_periods / rate_hz): until it trips, the joint's last
+#: command is held. A 25 N m command held on the hip (a = 1.45 kg m^2 with the reflected rotor
+#: inertia, identified) accelerates it at 17 rad/s^2: about 0.5 rad (30 deg) in 0.25 s, but
+#: 8.6 rad in 1 s, far past the joint's range. 0.25 s still rides out the executor and machine
+#: stalls measured here (up to 40-150 ms; the shipped configs use 0.1 s and 0.05 s).
+MAX_WATCHDOG_S = 0.25
+#: Longest recovery time, s (recovery_periods / rate_hz): the joint stays braked this long
+#: after its commands are back; more than half a stride (1.09 s) would leave the leg limp
+#: for the next step.
+MAX_RECOVERY_S = 0.5
 #: The miss log keeps at most this many rows (24 B each); later misses are only counted.
 MISS_LOG_MAX_ROWS = 1_000_000
 #: Header of the miss log CSV (``miss_log_path``).
@@ -151,6 +168,10 @@ class LegPlantConfig:
     diagnostics_period_s: float
     executor: str
     miss_log_path: str
+    hip_command_writers: tuple[str, ...] = ()
+    knee_command_writers: tuple[str, ...] = ()
+    foreign_writer_action: str = "refuse"
+    stamp_tolerance_s: float = 1.0
 
 
 def leg_plant_specs() -> list[Spec]:
@@ -167,13 +188,16 @@ def leg_plant_specs() -> list[Spec]:
         Spec("command_joints", list(JOINTS), "joints whose command the plant expects; the "
              "others stay in the safe state", string_list(options=JOINTS), read_only=True),
         Spec("watchdog_periods", 10, "realtime: periods without a fresh valid command before "
-             "the joint goes to the safe state", integer(ge=1, le=100000), unit="periods"),
+             "the joint goes to the safe state (watchdog_periods / rate_hz <= "
+             f"{MAX_WATCHDOG_S:g} s)", integer(ge=1, le=100000), unit="periods"),
         Spec("recovery_periods", 3, "realtime: consecutive fresh valid commands that bring a "
-             "joint out of the safe state", integer(ge=1, le=100000), unit="periods"),
+             f"joint out of the safe state (recovery_periods / rate_hz <= {MAX_RECOVERY_S:g} s)",
+             integer(ge=1, le=100000), unit="periods"),
         Spec("max_abs_command", [], "per joint [hip, knee], the absolute command above which a "
-             f"command is rejected; empty = {COMMAND_RANGE_MARGIN} x the drive's range (peak "
-             "torque or voltage limit)", float_list(length=(0, 2), element=floating(gt=0.0)),
-             unit="N m or V"),
+             f"command is rejected, each <= {COMMAND_RANGE_MARGIN} x the drive's range; empty = "
+             f"{COMMAND_RANGE_MARGIN} x the drive's range (peak torque r Kt I_max in torque "
+             "mode, voltage limit in voltage mode)",
+             float_list(length=(0, 2), element=floating(gt=0.0)), unit="N m or V"),
         Spec("initial_position_rad", [0.0, 0.0], "initial joint angles [hip, knee] (model "
              "angles)", float_list(length=2), unit="rad", read_only=True),
         Spec("initial_velocity_rad_s", [0.0, 0.0], "initial joint velocities [hip, knee]",
@@ -221,7 +245,28 @@ def leg_plant_specs() -> list[Spec]:
              "low-pass cut-off of the velocity estimate (0 = raw difference)",
              floating(ge=0.0), unit="Hz", read_only=True),
     ]
+    specs += [
+        Spec(f"{joint}_command_writers", [""], f"node names allowed to drive /{joint}/command; "
+             "the first of them whose valid command arrives is pinned, every other writer is "
+             "refused and reported (ERROR naming its node) until the pinned one leaves the "
+             "graph; [] or [''] = any node (the first valid writer is pinned)",
+             string_list(nonempty=False, unique=False), read_only=True)
+        for joint in JOINTS
+    ] + [
+        Spec("foreign_writer_action", "refuse", "a command from another writer than the "
+             "pinned one: refuse (refused, counted, reported) or safe (also the joint to its "
+             "safe state while the foreign writer publishes, recovering as after a watchdog "
+             "trip)", choice(FOREIGN_WRITER_ACTIONS)),
+        Spec("stamp_tolerance_s", 1.0, "a command stamped further than this from the state "
+             "it should answer is refused as a bad stamp (counted apart from late commands)",
+             floating(gt=0.0, le=3600.0), unit="s"),
+    ]
     return specs + common.common_specs()
+
+
+def _writers(values: Sequence[str]) -> tuple[str, ...]:
+    """Allowed writer names from a parameter ([''] and [] both mean any)."""
+    return tuple(v for v in values if v)
 
 
 def _build_physics(values: dict[str, Any]) -> tuple[LegParams, tuple[MotorParams, ...],
@@ -317,6 +362,7 @@ class LegPlantNode(Node):
                          **kwargs)
         self._specs = leg_plant_specs()
         values = declare(self, self._specs)
+        common.check_parameter_files(self, self._specs, kwargs)  # unknown keys, no section
         leg, motors, sensors = _build_physics(values)
         self.motors = motors
         self.mode = DriveMode(values["command_mode"])
@@ -324,6 +370,8 @@ class LegPlantNode(Node):
         values["max_abs_command"] = limits
         cfg = LegPlantConfig(**{f.name: values[f.name]
                                 for f in dataclasses.fields(LegPlantConfig)})
+        cfg = dataclasses.replace(cfg, hip_command_writers=_writers(cfg.hip_command_writers),
+                                  knee_command_writers=_writers(cfg.knee_command_writers))
         self.cfg = cfg
         self.dt_ns = cv.seconds_to_ns(1.0 / cfg.rate_hz)
         if self.dt_ns <= 0 or abs(1e9 / cfg.rate_hz - self.dt_ns) > 1e-3:
@@ -352,6 +400,8 @@ class LegPlantNode(Node):
         self._clock_every = cfg.clock_every_n_steps
         self._recovery_periods = cfg.recovery_periods
         self._max_abs = limits
+        self._foreign_action = cfg.foreign_writer_action
+        self._stamp_tol_ns = int(cfg.stamp_tolerance_s * 1e9)
         self._unit = "N m" if self.mode is DriveMode.TORQUE else "V"
         self._max_steps = int(round(cfg.max_duration_s * 1e9 / self.dt_ns)) \
             if cfg.max_duration_s > 0 else -1
@@ -378,6 +428,9 @@ class LegPlantNode(Node):
         self.rejected = [0, 0]
         self.last_rejection = ["", ""]
         self.late = [0, 0]
+        self.bad_stamps = [0, 0]          # commands stamped beyond stamp_tolerance_s
+        self.foreign_safe_periods = [0, 0]  # periods held safe because of a foreign writer
+        self._foreign_until_k = [-1, -1]  # foreign_writer_action safe: safe until this step
         self.duplicate_answers = [0, 0]   # a second valid answer to the same state
         self.misses = [0, 0]
         self.step_misses = 0
@@ -425,16 +478,27 @@ class LegPlantNode(Node):
                                              common.STATE_PUB_QOS)
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
                                                common.DIAGNOSTICS_QOS)
-        self._cmd_subs = []
+        # Every callback goes through the guard: an exception is reported, never the end of
+        # the process (nodes/guard.py).
+        self.guard = CallbackGuard(self)
+        wrap = self.guard.wrap
+        # One pinned writer per command input (nodes/pinned_input.py).
+        allowed = {"hip": cfg.hip_command_writers, "knee": cfg.knee_command_writers}
+        self._pins: dict[int, PinnedInput] = {}
         for j in self.expected:
-            self._cmd_subs.append(self.create_subscription(
-                JointState, common.command_topic(JOINTS[j]),
-                (lambda msg, j=j: self._on_command(j, msg)), common.COMMAND_QOS, raw=True))
+            self._pins[j] = PinnedInput(
+                self, JointState, common.command_topic(JOINTS[j]), common.COMMAND_QOS,
+                (lambda data, _name, _gid, j=j: self._on_command(j, data)),
+                allowed=allowed[JOINTS[j]],
+                on_foreign=(lambda name, count, j=j: self._on_foreign(j, name, count)),
+                wrap=wrap, release_after_s=self._watchdog_s())
+        self._cmd_subs = [self._pins[j].doorbell for j in self.expected]
         self._diag_due_k = -1             # realtime: a report is due (step it fell due at)
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
-                                               self._on_diag_timer)
+                                               wrap("diagnostics timer", self._on_diag_timer))
         if self.lockstep:
-            self._start_timer = common.steady_timer(self, 0.02, self._try_start)
+            self._start_timer = common.steady_timer(self, 0.02,
+                                                    wrap("lockstep start", self._try_start))
             self._resend_timer = None
         else:
             self._tick_timer = None
@@ -443,18 +507,50 @@ class LegPlantNode(Node):
     # ---- parameters ----------------------------------------------------------------------
     def _command_limits(self, values: dict[str, Any], motors: Sequence[MotorParams]
                         ) -> tuple[float, float]:
+        """The safety bounds, checked at start-up and on every run-time set (both call this):
+        watchdog and recovery times (MAX_WATCHDOG_S, MAX_RECOVERY_S) and max_abs_command
+        within COMMAND_RANGE_MARGIN x each drive's range; ParameterError naming the rule.
+        Returns the command limits [hip, knee]."""
+        rate = values["rate_hz"]
+        for name, bound in (("watchdog_periods", MAX_WATCHDOG_S),
+                            ("recovery_periods", MAX_RECOVERY_S)):
+            n = values[name]
+            if n / rate > bound * (1.0 + 1e-12):
+                raise ParameterError(name, n, f"{name} / rate_hz = {n} / {rate:g} Hz = "
+                                     f"{n / rate:g} s must be <= {bound:g} s (at most "
+                                     f"{int(bound * rate + 1e-9)} periods at this rate)")
+        torque = values["command_mode"] == DriveMode.TORQUE.value
         given = values["max_abs_command"]
         if given:
+            for j, (v, m) in enumerate(zip(given, motors)):
+                rng = m.peak_torque_Nm if torque else m.voltage_limit_V
+                bound = COMMAND_RANGE_MARGIN * rng
+                if not v <= bound * (1.0 + 1e-9):
+                    what = (f"peak torque r Kt I_max = {rng:.4g} N m" if torque
+                            else f"voltage limit = {rng:.4g} V")
+                    raise ParameterError("max_abs_command", given,
+                                         f"element {j} ({JOINTS[j]}) = {v:g} must be <= "
+                                         f"{COMMAND_RANGE_MARGIN:g} x the {JOINTS[j]} drive's "
+                                         f"range = {bound:.4g} {'N m' if torque else 'V'} "
+                                         f"({what})")
             return (float(given[0]), float(given[1]))
         if values["command_mode"] == DriveMode.TORQUE.value:
             return tuple(COMMAND_RANGE_MARGIN * m.peak_torque_Nm for m in motors)  # type: ignore
         return tuple(COMMAND_RANGE_MARGIN * m.voltage_limit_V for m in motors)  # type: ignore
+
+    def _watchdog_s(self) -> float:
+        """The watchdog time, s: a pinned writer silent this long may be replaced."""
+        return self._watchdog_periods / self.cfg.rate_hz
 
     def _apply_runtime(self, values: dict[str, Any], changed: frozenset[str]) -> None:
         limits = self._command_limits(values, self.motors)
         self._watchdog_periods = values["watchdog_periods"]
         self._recovery_periods = values["recovery_periods"]
         self._max_abs = limits
+        self._foreign_action = values["foreign_writer_action"]
+        self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
+        for pin in self._pins.values():
+            pin.release_after_s = self._watchdog_s()
 
     # ---- publication ---------------------------------------------------------------------
     def _publish_state(self) -> None:
@@ -528,7 +624,8 @@ class LegPlantNode(Node):
         self._begin_wait()
         self._publish_state()
         self._resend_timer = common.steady_timer(self, self.cfg.lockstep_resend_s,
-                                                 self._check_progress)
+                                                 self.guard.wrap("lockstep resend",
+                                                                 self._check_progress))
         self.get_logger().info(f"lockstep started: {self.cfg.rate_hz:g} Hz, expecting "
                                f"{', '.join(JOINTS[j] for j in self.expected)}")
 
@@ -538,6 +635,9 @@ class LegPlantNode(Node):
     def _check_progress(self) -> None:
         if not self.running:
             return
+        if self._progress == self._seen_progress:
+            for pin in self._pins.values():
+                pin.drain()   # a command whose doorbell rang early (pinned_input)
         if self._progress == self._seen_progress:
             # Nothing happened for lockstep_resend_s: re-send the same /clock and state.
             self.resends += 1
@@ -579,11 +679,14 @@ class LegPlantNode(Node):
     def _start_realtime(self) -> None:
         # The clock starts at the first tick, so construction and executor start-up delays do
         # not leave the plant behind the wall clock from the outset.
-        self._tick_timer = common.steady_timer(self, 1.0 / self.cfg.rate_hz, self._on_tick)
+        self._tick_timer = common.steady_timer(self, 1.0 / self.cfg.rate_hz,
+                                               self.guard.wrap("tick", self._on_tick))
 
     def _on_tick(self) -> None:
         if self.finished:
             return
+        for pin in self._pins.values():
+            pin.drain()   # a command whose doorbell rang before its reader held it
         now = time.perf_counter()
         period = self.dt_ns * 1e-9
         if not self.running:
@@ -697,12 +800,28 @@ class LegPlantNode(Node):
 
     def destroy_node(self) -> None:
         self.write_miss_log()
+        for pin in self._pins.values():
+            pin.close()
         super().destroy_node()
 
     def _realtime_period(self, fresh_allowed: bool) -> None:
         """Commands, watchdog and safe state for one period, then integrate it."""
         missed_step = False
         for j in self.expected:
+            if self._foreign_until_k[j] > self.k:
+                # foreign_writer_action safe: braked while another writer publishes; leaves
+                # it as after a trip, after recovery_periods fresh commands of the pinned one.
+                self.foreign_safe_periods[j] += 1
+                self._streak[j] = 0
+                if not self.safe[j]:
+                    self.safe[j] = True
+                    self.watchdog_trips[j] += 1
+                    self.trip_stamp_ns[j] = self.stamp_ns
+                    self._publish_diag_soon = True
+                if fresh_allowed and self._fresh[j]:
+                    self.u[j] = self._fresh_u[j]
+                    self._missing[j] = 0
+                continue
             if fresh_allowed and self._fresh[j]:
                 self.u[j] = self._fresh_u[j]
                 self._missing[j] = 0
@@ -759,8 +878,23 @@ class LegPlantNode(Node):
                 self.publish_diagnostics()
 
     # ---- commands ------------------------------------------------------------------------
-    def _on_command(self, j: int, msg: bytes | JointState) -> None:
-        """A command for joint j, serialized (the subscription is raw) or a message."""
+    def _on_foreign(self, j: int, name: str, count: int) -> None:
+        """A command from another writer than joint j's pinned one was refused."""
+        if self._foreign_action == "safe" and not self.lockstep:
+            self._foreign_until_k[j] = self.k + self._watchdog_periods
+        if count == 1 or count % 1000 == 0:
+            pin = self._pins[j]
+            self.get_logger().error(
+                f"{JOINTS[j]}: command from node '{name}' refused ({count} so far): "
+                f"{common.command_topic(JOINTS[j])} is pinned to node '{pin.pinned_node}'")
+            if count == 1:
+                self._publish_diag_soon = True
+                if self.lockstep or not self.running:
+                    self.publish_diagnostics()
+
+    def _on_command(self, j: int, msg: bytes | JointState) -> bool:
+        """A command for joint j, serialized (the subscription is raw) or a message; True
+        when it was valid (its writer may then be pinned)."""
         try:
             if isinstance(msg, bytes):
                 cmd = cv.read_command_raw(msg, JOINTS[j], self._max_abs[j], self._unit)
@@ -772,11 +906,24 @@ class LegPlantNode(Node):
             if self.rejected[j] == 1 or self.rejected[j] % 1000 == 0:
                 self.get_logger().warning(f"{JOINTS[j]} command rejected "
                                           f"({self.rejected[j]} so far): {exc}")
-            return
+            return False
+        if self.running and abs(cmd.stamp_ns - self.stamp_ns) > self._stamp_tol_ns:
+            # Stamped nowhere near the state it should answer: a bad clock or a forged
+            # message, not a late answer.
+            self.bad_stamps[j] += 1
+            self.rejected[j] += 1
+            self.last_rejection[j] = (
+                f"command stamp {cmd.stamp_ns * 1e-9:.6f} s is {(cmd.stamp_ns - self.stamp_ns) * 1e-9:+.3f} s "
+                f"from the state it should answer (tolerance {self._stamp_tol_ns * 1e-9:g} s)")
+            if self.bad_stamps[j] == 1 or self.bad_stamps[j] % 1000 == 0:
+                self.get_logger().warning(f"{JOINTS[j]} command refused: "
+                                          f"{self.last_rejection[j]}")
+            return False
         if self.lockstep:
             self._lockstep_command(j, cmd)
         else:
             self._realtime_command(j, cmd)
+        return True
 
     def _record_latency(self) -> None:
         lat = time.perf_counter() - self._pub_wall
@@ -839,6 +986,14 @@ class LegPlantNode(Node):
             any(self.rejected) else cv.OK
         if any(self.watchdog_trips[j] and self.safe[j] for j in (0, 1)):
             level = cv.ERROR
+        foreign = [j for j in self.expected if self._foreign_recent(j)]
+        if foreign:
+            level = cv.ERROR
+            message += "; foreign command writer refused on " + \
+                ", ".join(common.command_topic(JOINTS[j]) for j in foreign)
+        if self.guard.active():
+            level = cv.ERROR
+            message += f"; callback error: {self.guard.last_error}"
         values: dict[str, object] = {
             "mode": mode, "command_mode": self.mode.value, "rate_hz": self.cfg.rate_hz,
             "time_s": self.stamp_ns * 1e-9 - self.start_ns * 1e-9, "steps": self.k,
@@ -847,6 +1002,7 @@ class LegPlantNode(Node):
             "overruns": self.overruns, "rebases": self.rebases, "resends": self.resends,
             "waiting": waiting,
         }
+        values.update(self.guard.values())
         values.update(self.latency_stats())
         values.update(self.run_stats())
         nj = min(self._jit_n, self._jit.size)
@@ -858,6 +1014,14 @@ class LegPlantNode(Node):
             expected = j in self.expected
             if not expected:
                 jl, jm = cv.OK, "not commanded: safe state"
+            elif expected and self._foreign_recent(j):
+                st = self._pins[j].stats
+                jl, jm = cv.ERROR, (
+                    f"foreign writer '{st.last_refused_node}' on {common.command_topic(joint)} "
+                    f"refused ({st.refused.get(st.last_refused_node, 0)} messages); pinned to "
+                    f"'{self._pins[j].pinned_node}'" +
+                    ("; safe state while it publishes" if self._foreign_action == "safe" and
+                     self.safe[j] else ""))
             elif self.safe[j] and self.watchdog_trips[j]:
                 jl, jm = cv.ERROR, "safe state (watchdog): drive 0 V, windings shorted"
             elif self.safe[j]:
@@ -875,12 +1039,30 @@ class LegPlantNode(Node):
                  "duplicate_answers": self.duplicate_answers[j],
                  "rejected_commands": self.rejected[j],
                  "last_rejection": self.last_rejection[j],
+                 "bad_stamps": self.bad_stamps[j],
+                 **self._writer_values(j),
                  "watchdog_trips": self.watchdog_trips[j], "recoveries": self.recoveries[j],
                  "watchdog_periods": self._watchdog_periods,
                  "saturation_time_s": self.saturated_steps[j] * dt,
                  "at_limit_time_s": self.limit_steps[j] * dt},
                 hardware_id=joint))
         return statuses
+
+    def _foreign_recent(self, j: int) -> bool:
+        pin = self._pins.get(j)
+        return pin is not None and pin.stats.last_refused_wall >= 0.0 and \
+            time.monotonic() - pin.stats.last_refused_wall < FOREIGN_REPORT_S
+
+    def _writer_values(self, j: int) -> dict[str, object]:
+        pin = self._pins.get(j)
+        if pin is None:
+            return {}
+        st = pin.stats
+        return {"pinned_writer": pin.pinned_node, "writer_pins": st.pins,
+                "foreign_refused": st.refused_total,
+                "foreign_writers": ", ".join(f"{n}: {c}" for n, c in st.refused.items()),
+                "foreign_safe_periods": self.foreign_safe_periods[j],
+                "empty_doorbells": st.empty_rings}
 
     def _on_diag_timer(self) -> None:
         """Periodic report. While realtime stepping runs, it is only marked due and goes out

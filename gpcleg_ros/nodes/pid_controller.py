@@ -15,7 +15,8 @@ from typing import Any
 
 from rclpy.parameter import Parameter
 
-from gpcleg_ros.core.pid import PAPER_PID, PidController, PidParams
+from gpcleg_ros.core.gpc import PAPER_GPC
+from gpcleg_ros.core.pid import PAPER_PID, PidController, PidParams, check_pid_closed_loop_stable
 from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.joint_controller import JointControllerNode
 from gpcleg_ros.parameters import ParameterError, Spec, floating
@@ -54,11 +55,18 @@ class PidControllerNode(JointControllerNode):
                                  "must be < 2 (forward-Euler derivative filter stability)")
         params = PidParams(sample_time_s=sample_time_s, kp=values["kp"], ki=values["ki"],
                            kd=values["kd"], n_filter=n, u_min=u_min, u_max=u_max)
+        gains = {k: values[k] for k in ("kp", "ki", "kd", "n_filter")}
         try:
-            return PidController(params)
+            ctl = PidController(params)
         except ValueError as exc:
-            raise ParameterError("PID", {k: values[k] for k in ("kp", "ki", "kd", "n_filter")},
-                                 str(exc)) from None
+            raise ParameterError("PID", gains, str(exc)) from None
+        try:
+            # Stable on the joint's SISO model (the PID has none of its own: the paper's
+            # identified one, core.gpc.PAPER_GPC) before it may run.
+            check_pid_closed_loop_stable(params, PAPER_GPC[values["joint"]][0])
+        except ValueError as exc:
+            raise ParameterError("kp/ki/kd/n_filter", gains, str(exc)) from None
+        return ctl
 
     def controller_summary(self) -> dict[str, object]:
         p = self.controller.params

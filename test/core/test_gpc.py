@@ -289,3 +289,80 @@ def test_ill_conditioned_design_names_the_matrix_its_condition_number_and_the_tu
     assert float(m.group(1)) > 1e14
     assert float(m.group(2)) == params.lambda_ and int(m.group(3)) == params.nu
     assert "increase lambda or reduce nu" in str(exc.value)
+
+
+# ----------------------------------------------------------------- closed-loop stability
+def _linear_loop_decay(ctl: GpcIController, model: SisoModel, n: int, k1: int, k2: int,
+                       width: int) -> float:
+    """Decay factor per sample of the controller itself (integrator included) closed on the
+    ZOH model, w = 0, from a 0.01 rad initial offset: (rms late / rms early)^(1/(k2-k1))."""
+    c = discretize_zoh(model, ctl.sample_time_s)
+    y, u = np.zeros(n), np.zeros(n)
+    ctl.reset(0.0)
+    w = np.zeros(ctl.preview_samples + 1)
+    for t in range(n):
+        if t == 0:
+            y[t] = 0.01
+        else:
+            y[t] = (-c.a[1] * y[t - 1] + c.b[0] * u[t - 1]
+                    + ((-c.a[2] * y[t - 2] + c.b[1] * u[t - 2]) if t >= 2 else 0.0))
+        u[t] = ctl.step(y[t], w).u
+    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+    return (rms(y[k2 : k2 + width]) / rms(y[k1 : k1 + width])) ** (1.0 / (k2 - k1))
+
+
+def test_paper_and_fast_designs_are_stable_with_their_integrators() -> None:
+    import yaml
+    from pathlib import Path
+    from gpcleg_ros.core.gpc import FAST_GPC, check_closed_loop_stable
+
+    for joint in ("hip", "knee"):
+        model, params = PAPER_GPC[joint]
+        poles = check_closed_loop_stable(GpcDesign.build(model, params))
+        assert np.max(np.abs(poles)) < 0.9
+        check_closed_loop_stable(params, model)  # params + model: the same
+    cfg = yaml.safe_load((Path(__file__).parents[2] / "config" / "fast_1khz.yaml").read_text())
+    for joint in ("hip", "knee"):
+        r = cfg[f"gpc_{joint}"]["ros__parameters"]
+        model = SisoModel(r["model_inertia_kgm2"], r["model_damping_Nms"], r["model_stiffness_Nm"])
+        params = GpcParams(sample_time_s=1.0 / cfg["leg_plant"]["ros__parameters"]["rate_hz"],
+                           n1=r["n1"], n2=r["n2"], nu=r["nu"], lambda_=r["lambda"],
+                           t_filter=tuple(r["t_filter"]), ki_Nm_per_rad_s=r["ki"],
+                           u_min=r["u_min_Nm"], u_max=r["u_max_Nm"])
+        assert (model, replace(params, u_min=-math.inf, u_max=math.inf)) == FAST_GPC[joint]
+        poles = check_closed_loop_stable(params, model)
+        assert np.max(np.abs(poles)) < 0.99
+
+
+def test_unstable_gpc_tuning_is_refused_naming_it() -> None:
+    from gpcleg_ros.core.gpc import check_closed_loop_stable
+
+    model, params = PAPER_GPC["hip"]
+    bad = replace(params, ki_Nm_per_rad_s=1e12)
+    with pytest.raises(ValueError) as exc:
+        check_closed_loop_stable(bad, model)
+    text = str(exc.value)
+    m = re.search(r"largest \|pole\| = (\S+) >= ", text)
+    assert m and float(m.group(1)) > 1.0, text
+    for part in ("ki = 1000000000000.0", "lambda = 1e-05", "n1 = 1", "n2 = 22", "nu = 2",
+                 "sample_time_s = 0.01"):
+        assert part in text, (part, text)
+
+
+@pytest.mark.parametrize("ki", [0.0, 500.0, 2.0e4, 5.0e4])
+def test_closed_loop_poles_match_the_simulated_decay(ki: float) -> None:
+    """Independent check: the controller itself on the linear model decays (or grows) at the
+    rate of the largest pole magnitude. ki = 5e4 is unstable only through the integrator:
+    the GPC loop alone (ki = 0) has the same 0.870 as ki = 500 nearly."""
+    from gpcleg_ros.core.gpc import check_closed_loop_stable
+
+    model, params = PAPER_GPC["hip"]
+    p = replace(params, ki_Nm_per_rad_s=ki)
+    rho = float(np.max(np.abs(GpcDesign.build(model, p).closed_loop_poles())))
+    measured = _linear_loop_decay(GpcIController(model, p), model, 400, 100, 250, 50)
+    assert measured == pytest.approx(rho, rel=5e-3), (measured, rho)
+    if rho >= 1.0:
+        with pytest.raises(ValueError, match="unstable"):
+            check_closed_loop_stable(p, model)
+    # with the integrator left out the unstable case would look stable: it is in the poles
+    assert (rho > 1.0) == (ki == 5.0e4)

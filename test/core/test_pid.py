@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import signal
@@ -76,3 +78,55 @@ def test_per_sample_limits_act_as_the_parameters_limits() -> None:
             (b.u, b.saturated, b.u_feedback, b.u_integral)
     assert any(wide.step(0.0, np.array([5.0]), 0.0, (-1.0, 2.0)).saturated for _ in range(3))
     assert (wide.params.u_min, wide.params.u_max) == (-50.0, 50.0)
+
+
+def test_paper_pid_closed_loops_are_stable_and_huge_kp_is_refused() -> None:
+    import re
+    from dataclasses import replace
+
+    from gpcleg_ros.core.gpc import PAPER_GPC, discretize_zoh
+    from gpcleg_ros.core.pid import check_pid_closed_loop_stable, pid_closed_loop_poles
+
+    for joint in ("hip", "knee"):
+        model = PAPER_GPC[joint][0]  # the joint's own SISO model
+        for ts in (0.01, 0.001):
+            check_pid_closed_loop_stable(replace(PAPER_PID[joint], sample_time_s=ts), model)
+    bad = replace(PAPER_PID["hip"], kp=1e9)
+    with pytest.raises(ValueError) as exc:
+        check_pid_closed_loop_stable(bad, PAPER_GPC["hip"][0])
+    text = str(exc.value)
+    assert re.search(r"largest \|pole\| = (\S+) >= ", text) and "kp = 1000000000.0" in text
+    assert "ki = 2.0" in text and "kd = 5.0" in text and "n_filter = 50.0" in text
+    # Independent check: the PID itself on the linear model decays at max |pole|.
+    for kp, ki, kd in ((200.0, 2000.0, 5.0), (50.0, 500.0, 1.0)):
+        p = replace(PAPER_PID["hip"], kp=kp, ki=ki, kd=kd)
+        model = PAPER_GPC["hip"][0]
+        rho = float(np.max(np.abs(pid_closed_loop_poles(p, model))))
+        c = discretize_zoh(model, p.sample_time_s)
+        ctl = PidController(p)
+        n = 600
+        y, u = np.zeros(n), np.zeros(n)
+        for t in range(n):
+            if t == 0:
+                y[t] = 0.01
+            else:
+                y[t] = (-c.a[1] * y[t - 1] + c.b[0] * u[t - 1]
+                        + ((-c.a[2] * y[t - 2] + c.b[1] * u[t - 2]) if t >= 2 else 0.0))
+            u[t] = ctl.step(y[t], np.array([0.0])).u
+        rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
+        measured = (rms(y[400:450]) / rms(y[150:200])) ** (1.0 / 250)
+        assert measured == pytest.approx(rho, rel=1e-2), (kp, ki, kd, measured, rho)
+
+
+def test_pid_without_integral_action_is_not_refused_for_its_idle_integrator() -> None:
+    """ki = 0: the integrator's pole at z = 1 cancels (its state never moves), so a stable
+    P or PD loop passes; the order drops by one (plant 2 + derivative filter 1)."""
+    from gpcleg_ros.core.gpc import PAPER_GPC
+    from gpcleg_ros.core.pid import check_pid_closed_loop_stable, pid_closed_loop_poles
+    model = PAPER_GPC["hip"][0]
+    p = PidParams(sample_time_s=0.01, kp=100.0, ki=0.0, kd=0.0, n_filter=50.0,
+                  u_min=-74.0, u_max=74.0)
+    poles = check_pid_closed_loop_stable(p, model)
+    assert len(poles) == 3 and np.max(np.abs(poles)) < 0.999
+    with_i = pid_closed_loop_poles(replace(p, ki=1e-9), model)
+    assert len(with_i) == 4 and np.isclose(np.max(np.abs(with_i)), 1.0, atol=1e-6)

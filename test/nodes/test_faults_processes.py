@@ -365,22 +365,7 @@ def test_stalled_controller_is_late_then_safe_and_recovers_when_it_resumes(runni
     misses, the watchdog makes the joint safe, and when the controller answers in time again
     the joint recovers. The other joint is not affected."""
     graph, watch = running
-    v0 = watch.drive("knee")[2]
-    late0, rejected0 = int(v0["late_commands"]), int(v0["rejected_commands"])
-    # A valid command that answers an old state (as a controller that fell behind sends it):
-    # counted as late, not used.
-    pub = watch.node.create_publisher(JointState, common.command_topic("knee"),
-                                      QoSProfile(depth=100,
-                                                 reliability=ReliabilityPolicy.RELIABLE))
-    watch.spin_until(lambda: pub.get_subscription_count() >= 1, WAIT_S,
-                     "the plant to subscribe to the test's /knee/command publisher")
-    for k in range(5, 10):
-        pub.publish(cv.CommandWriter("knee").fill(watch.states[-k][0], 1.0))
-        watch.spin_for(0.01)
-    watch.spin_until(lambda: int(watch.drive("knee")[2]["late_commands"]) >= late0 + 5,
-                     WAIT_S, "the plant to count the late commands")
     v0 = watch.settled()
-    assert int(v0["rejected_commands"]) == rejected0   # valid, only late
     late0, misses0 = int(v0["late_commands"]), int(v0["misses"])
     trips0, recoveries0 = int(v0["watchdog_trips"]), int(v0["recoveries"])
     # Then the controller itself stalls.
@@ -398,7 +383,8 @@ def test_stalled_controller_is_late_then_safe_and_recovers_when_it_resumes(runni
     v = watch.drive("knee")[2]
     assert int(v["watchdog_trips"]) > trips0
     assert int(v["misses"]) >= misses0 + WATCHDOG
-    assert int(v["late_commands"]) >= late0   # (an answer to a state it held is late too)
+    # The answers to the states it held while stopped came after their ticks: late, not used.
+    assert int(v["late_commands"]) > late0
     watch.spin_until(lambda: watch.driven("hip"), WAIT_S, "the hip driven")
     watch.assert_states_finite_and_in_range()
     _stopped_cleanly(graph)
@@ -418,60 +404,46 @@ GARBAGE = [
 ]
 
 
-def test_garbage_commands_are_rejected_with_reasons_and_never_reach_the_plant(
+def test_commands_from_another_writer_are_refused_and_never_reach_the_plant(
         running) -> None:
+    """Another process's writer on /hip/command (this test's node): garbage of every kind,
+    and valid-looking answers of +50 N m stamped with the newest state (which would take the
+    controller's place for that period), all refused as a foreign writer before decoding,
+    counted, and reported ERROR naming the node; the controller keeps driving the hip. (The
+    content rules for the pinned writer's own garbage: test_lockstep.py.)"""
     graph, watch = running
     pub = watch.node.create_publisher(JointState, common.command_topic("hip"),
                                       QoSProfile(depth=100,
                                                  reliability=ReliabilityPolicy.RELIABLE))
     watch.spin_until(lambda: pub.get_subscription_count() >= 1, WAIT_S,
                      "the plant to subscribe to the test's /hip/command publisher")
-    hip0 = watch.drive("hip")[2]
+    hip0 = watch.settled("hip")
     rejected0, dup0 = int(hip0["rejected_commands"]), int(hip0["duplicate_answers"])
+    foreign0 = int(hip0["foreign_refused"])
+    assert hip0["pinned_writer"] == "gpc_hip"
     t0 = watch.states[-1][0]
     sent = 0
-    for fields, reason in GARBAGE:
+    for fields, _reason in GARBAGE + [(dict(name=["hip"], effort=[50.0]), "")] * 3:
         for _ in range(4):
-            # Stamped as an answer to the newest state: were it accepted, it would take the
-            # controller's place for that period (and the real answer would be a duplicate).
             msg = JointState(**fields)
             cv.ns_to_time(watch.states[-1][0], msg.header.stamp)
             pub.publish(msg)
             sent += 1
             watch.spin_for(0.01)
-        want = rejected0 + sent
-        watch.spin_until(lambda: int(watch.drive("hip")[2].get("rejected_commands", -1))
-                         >= want, WAIT_S, f"the plant to count {reason!r}")
-        _, message, values = watch.drive("hip")
-        assert int(values["rejected_commands"]) == want  # each one counted, exactly
-        assert reason in values["last_rejection"], values["last_rejection"]
-        # The drive's message reports the rejection, unless a watchdog trip outranks it: this
-        # VM stops for up to 150 ms at times (bench/RESULTS.md), longer than the watchdog's
-        # 10 periods, and the plant then rightly shows the safe state (ERROR over WARN).
-        tripped = values["safe_state"] == "true" and int(values["watchdog_trips"]) > 0
-        assert message.startswith("commands rejected: ") or \
-            (tripped and message.startswith("safe state (watchdog)")), (message, values)
-    # A malformed stamp: rejected too, with its own reason.
-    msg = JointState(name=["hip"], effort=[1.0])
-    msg.header.stamp.sec = 1
-    msg.header.stamp.nanosec = 1_500_000_000
-    pub.publish(msg)
-    sent += 1
-    watch.spin_until(lambda: int(watch.drive("hip")[2]["rejected_commands"])
-                     >= rejected0 + sent, WAIT_S, "the plant to count the bad stamp")
-    assert "command.header.stamp.nanosec = 1500000000 must be < 1e9" in \
-        watch.drive("hip")[2]["last_rejection"]
-
+    watch.spin_until(lambda: int(watch.drive("hip")[2].get("foreign_refused", -1))
+                     >= foreign0 + sent, WAIT_S, "the plant to refuse every foreign command")
+    level, message, values = watch.drive("hip")
+    assert int(values["foreign_refused"]) == foreign0 + sent   # each one counted, exactly
+    assert int(values["rejected_commands"]) == rejected0       # never decoded
+    assert "fault_watcher: " in values["foreign_writers"]
+    assert values["pinned_writer"] == "gpc_hip"
+    assert level == 2 and "foreign writer 'fault_watcher' on /hip/command refused" in message
     # None displaced the controller's command (it would then have been a duplicate answer),
-    # and the hip is driven by its controller: WARN, the rejections are reported.
+    # and the hip is driven by its controller.
     watch.spin_until(lambda: watch.answered("hip", t0) >= 50 and
                      watch.drive("hip")[2]["safe_state"] == "false", WAIT_S,
                      "the hip to be driven by its controller")
-    level, message, values = watch.drive("hip")
-    assert int(values["duplicate_answers"]) == dup0
-    assert level == 1 and message.startswith("commands rejected: ")
-    # The plant integrated no NaN: every state and motor state is finite and in range, and
-    # the applied hip command (the motor's voltage) stayed within the drive's range.
+    assert int(watch.drive("hip")[2]["duplicate_answers"]) == dup0
     watch.assert_states_finite_and_in_range()
     vmax = DEFAULT_MOTORS[0].voltage_limit_V
     assert all(abs(v[0]) <= vmax * (1 + 1e-12) for _, v in watch.motor)

@@ -3,6 +3,8 @@ conversions.read_trajectory, and a refused reference is counted and reported, ne
 
 from __future__ import annotations
 
+import time
+
 import math
 
 import numpy as np
@@ -15,15 +17,22 @@ from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.gpc_controller import GpcControllerNode
 
 
+#: Stamps start here: near the wall clock (the controllers refuse states and references stamped
+#: beyond their stamp_tolerance_s from it; the tests give them an hour), on a whole second.
+T0 = time.time_ns() // 10**9 * 10**9
+#: ... and a reference with a step (the second message's last point) is accepted.
+LOOSE = {"stamp_tolerance_s": 3600.0, "reference.max_acceleration_rad_s2": [1.0e5, 1.0e5]}
+
+
 def _reference(n: int = 40) -> JointTrajectory:
     pos = np.column_stack([np.linspace(0.0, 0.3, n), np.linspace(0.0, -0.5, n)])
-    return cv.TrajectoryWriter(JOINTS, n).fill(10**9, [i * 20_000_000 for i in range(n)],
+    return cv.TrajectoryWriter(JOINTS, n).fill(T0, [i * 20_000_000 for i in range(n)],
                                                pos, np.ones((n, 2)))
 
 
 def test_refused_reference_is_reported_and_a_good_one_is_used(graph, P) -> None:
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
-                                      parameter_overrides=P()))
+                                      parameter_overrides=P(**LOOSE)))
     pub_node = graph.add(rclpy.create_node("ref_pub", context=graph.ctx))
     pub = pub_node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC,
                                     common.REFERENCE_QOS)
@@ -52,7 +61,7 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     periods' slack (never between a state and its command), in two stages on the hip's turns."""
     from sensor_msgs.msg import JointState
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
-                                      parameter_overrides=P()))
+                                      parameter_overrides=P(**LOOSE)))
     node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
     ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
     state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
@@ -61,7 +70,7 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     ts_ns = 10_000_000
 
     def state(k: int) -> None:
-        state_pub.publish(cv.arrays_to_joint_state(10**9 + k * ts_ns, JOINTS, np.zeros(2),
+        state_pub.publish(cv.arrays_to_joint_state(T0 + k * ts_ns, JOINTS, np.zeros(2),
                                                    np.zeros(2), np.zeros(2)))
         assert graph.spin_until(lambda: len(cmds.data["/hip/command"]) == k + 1, 5.0)
 
@@ -98,7 +107,7 @@ def test_realtime_diagnostics_go_out_after_a_command(graph, P) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
-                                      parameter_overrides=P(diagnostics_period_s=0.2)))
+                                      parameter_overrides=P(diagnostics_period_s=0.2, **LOOSE)))
     node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
     ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
     state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
@@ -106,14 +115,14 @@ def test_realtime_diagnostics_go_out_after_a_command(graph, P) -> None:
     rec = graph.recorder({"/diagnostics": DiagnosticArray, "/hip/command": JointState})
     ref_pub.publish(_reference())
     assert graph.spin_until(lambda: len(ctl._segments) == 1, 5.0)
-    state_pub.publish(cv.arrays_to_joint_state(10**9, JOINTS, np.zeros(2), np.zeros(2),
+    state_pub.publish(cv.arrays_to_joint_state(T0, JOINTS, np.zeros(2), np.zeros(2),
                                                np.zeros(2)))
     assert graph.spin_until(lambda: len(rec.data["/hip/command"]) == 1, 5.0)
     assert graph.spin_until(lambda: ctl._diag_due, 2.0)     # the timer fired while stepping
     n = len(rec.data["/diagnostics"])
     graph.spin_for(0.05)
     assert len(rec.data["/diagnostics"]) == n                # held back for the next command
-    state_pub.publish(cv.arrays_to_joint_state(10**9 + 10_000_000, JOINTS, np.zeros(2),
+    state_pub.publish(cv.arrays_to_joint_state(T0 + 10_000_000, JOINTS, np.zeros(2),
                                                np.zeros(2), np.zeros(2)))
     assert graph.spin_until(lambda: len(rec.data["/diagnostics"]) == n + 1, 2.0)
     assert not ctl._diag_due and len(rec.data["/hip/command"]) == 2

@@ -14,6 +14,8 @@ and reads the node's answers on ``/<joint>/command``.
 
 from __future__ import annotations
 
+import time
+
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +38,10 @@ from gpcleg_ros.nodes.pid_controller import PidControllerNode
 
 REPO = Path(__file__).resolve().parents[2]
 TS_NS = 10_000_000                    # 100 Hz
-T0_NS = 1_000_000_000                 # first state at t = 1 s
+T0_NS = 1_000_000_000                 # first state at t = 1 s after the fake plant's base
+#: The tests play the plant with step references and states faster than the wall clock: the
+#: controllers' input rules are widened (stamps within an hour, steps of 0.1 rad in 10 ms).
+LOOSE = {"stamp_tolerance_s": 3600.0, "reference.max_acceleration_rad_s2": [1.0e5, 1.0e5]}
 
 
 class FakePlant:
@@ -51,6 +56,9 @@ class FakePlant:
         self.state_pub = self.node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
                                                     common.STATE_PUB_QOS)
         self.rec = graph.recorder({common.command_topic(joint): JointState})
+        # Stamps near the wall clock (the controllers refuse states stamped beyond their
+        # stamp_tolerance_s from it), on the whole second: the 10 ms grid is kept.
+        self.base_ns = time.time_ns() // 10**9 * 10**9
 
     @property
     def commands(self) -> list[JointState]:
@@ -67,7 +75,7 @@ class FakePlant:
         pos = np.zeros((n, 2))
         pos[:, JOINTS.index(self.joint)] = reference_rad
         w = cv.TrajectoryWriter(JOINTS, n)
-        self.ref_pub.publish(w.fill(0, [i * TS_NS for i in range(n)], pos, np.zeros((n, 2))))
+        self.ref_pub.publish(w.fill(self.base_ns, [i * TS_NS for i in range(n)], pos, np.zeros((n, 2))))
         assert self.graph.spin_until(lambda: len(ctl._segments) > 0, 5.0), "no reference"
 
     def answer(self, k: int, y_rad: float, dq_rad_s: float) -> float:
@@ -76,7 +84,7 @@ class FakePlant:
         pos, vel = np.zeros(2), np.zeros(2)
         pos[j], vel[j] = y_rad, dq_rad_s
         n0 = len(self.commands)
-        stamp = T0_NS + k * TS_NS
+        stamp = self.base_ns + T0_NS + k * TS_NS
         self.state_pub.publish(cv.arrays_to_joint_state(stamp, JOINTS, pos, vel, np.zeros(2)))
         assert self.graph.spin_until(lambda: len(self.commands) > n0, 5.0), f"no answer to {k}"
         msg = self.commands[-1]
@@ -101,11 +109,11 @@ def test_voltage_clip_does_not_wind_up_the_controller(graph, P, kind, e1, e2) ->
     """
     if kind == "gpc":
         ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
-                                          parameter_overrides=P(command_mode="voltage")))
+                                          parameter_overrides=P(**LOOSE, command_mode="voltage")))
     else:
         ctl = graph.add(PidControllerNode("pid_hip", joint="hip", context=graph.ctx,
-                                          parameter_overrides=P(command_mode="voltage",
-                                                                kp=100.0, ki=200.0, kd=0.0)))
+                                          parameter_overrides=P(**LOOSE, command_mode="voltage",
+                                                                kp=100.0, ki=200.0, kd=2.0)))
     vmax = DEFAULT_MOTORS[0].voltage_limit_V
     n1, n2 = 100, 60
     k_rev = 100 + n1                          # grid index of the reversal (t = 2 s)
@@ -134,7 +142,7 @@ def test_voltage_conversion_uses_the_configured_motor(graph, P) -> None:
     R = 0.42 ohm, r Kt = 3 N m/A, Kb r = 3 V s/rad, 22.8 V (the datasheet motor: 0.21 ohm,
     3.09 N m/A, 3.08 V s/rad, 34.2 V)."""
     ctl = graph.add(PidControllerNode("pid_hip", joint="hip", context=graph.ctx,
-                                      parameter_overrides=P(command_mode="voltage", kp=100.0,
+                                      parameter_overrides=P(**LOOSE, command_mode="voltage", kp=100.0,
                                                             ki=0.0, kd=0.0, **MOTOR)))
     plant = FakePlant(graph, "hip")
     plant.connect(ctl, np.zeros(400))

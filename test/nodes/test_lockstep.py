@@ -106,14 +106,20 @@ def test_graph_reproduces_the_core_loop(graph, P, SIM) -> None:
     np.testing.assert_allclose(q_graph[:-1], res.q_meas_rad, atol=1e-9, rtol=0)
 
 
-def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bool = False):
-    """One lockstep run in a fresh context; returns raw bytes per topic and the plant."""
+def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bool = False,
+                  foreign: bool = False):
+    """One lockstep run in a fresh context; returns raw bytes per topic and the plant.
+
+    ``with_garbage``: a garbage command answers every state on /hip/command, through the hip
+    controller's own publisher (the writer the plant pinned: the garbage must be refused for
+    what it is), or with ``foreign`` from another node's writer (refused as a foreign writer).
+    """
     ctx = Context()
     rclpy.init(context=ctx)
     graph = ctx_graph_factory(ctx)
     try:
         phi = [1.2178, 0.0672, 0.1081, 19.0903, 1.6481, 0.6, 0.25, 1.0, 0.75]
-        plant, _ = build(graph, P, SIM, "gpc", duration_s=duration_s,
+        plant, ctls = build(graph, P, SIM, "gpc", duration_s=duration_s,
                          plant=dict(diagnostics_period_s=0.05), ctl=dict(feedforward_phi=phi))
         topics = {"/joint_states": JointState, "/motor_states": JointState,
                   "/hip/command": JointState, "/knee/command": JointState,
@@ -123,7 +129,8 @@ def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bo
         sent = []
         if with_garbage:
             saboteur = graph.add(rclpy.create_node("saboteur", context=ctx))
-            pub = saboteur.create_publisher(JointState, "/hip/command", 10)
+            pub = saboteur.create_publisher(JointState, "/hip/command", 10) if foreign else \
+                ctls[0]._cmd_pub
             kinds = [dict(effort=[math.nan]), dict(effort=[math.inf]),
                      dict(name=["knee"], effort=[1.0]), dict(effort=[1.0, 2.0]), dict(effort=[]),
                      dict(effort=[1e6]), dict(effort=[1.0], position=[0.0])]
@@ -141,7 +148,8 @@ def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bo
         n = plant.k + 1
         graph.spin_until(lambda: all(len(rec.data[t]) >= n for t in
                                      ("/joint_states", "/hip/command", "/knee/command")) and
-                         (not with_garbage or plant.rejected[0] == len(sent)), 3.0)
+                         (not with_garbage or plant.rejected[0] +
+                          plant._pins[0].stats.refused_total == len(sent)), 3.0)
         graph.spin_for(0.1)
         # Compare message content, not bytes: rclpy's serializer leaves padding bytes
         # uninitialised (the nodes' own serialized messages have zeroed padding).
@@ -187,6 +195,26 @@ def test_garbage_commands_are_rejected_and_never_reach_the_plant(P, SIM, graph_c
         "command." in plant.last_rejection[0]
 
 
+def test_commands_of_a_foreign_writer_are_refused_and_reported(P, SIM, graph_class) -> None:
+    """Garbage (and, among it, valid-looking commands) from another node's writer on
+    /hip/command: refused before decoding, counted per node, ERROR naming the node; the run is
+    bit-identical to a clean one."""
+    Graph = graph_class
+    clean, _, _, _ = _run_recorded(P, SIM, Graph, 0.5)
+    dirty, plant, sent, diags = _run_recorded(P, SIM, Graph, 0.5, with_garbage=True,
+                                              foreign=True)
+    assert len(sent) == 51
+    assert plant.rejected == [0, 0]
+    assert plant._pins[0].stats.refused == {"saboteur": len(sent)}
+    assert plant._pins[0].pinned_node == "gpc_hip"
+    assert dirty["/joint_states"] == clean["/joint_states"]
+    assert dirty["/motor_states"] == clean["/motor_states"]
+    hip = [s for d in diags for s in d.status if s.name.endswith("hip drive")]
+    errors = [s for s in hip if s.level == b"\x02"]
+    assert errors and "foreign writer 'saboteur' on /hip/command refused" in errors[-1].message
+    assert cv.diagnostic_values(hip[-1])["foreign_refused"] == str(len(sent))
+
+
 def test_rejection_reasons_are_specific(graph, P, SIM) -> None:
     """Each kind of bad command is rejected with its own reason (realtime node, no steps)."""
     plant = graph.add(LegPlantNode(context=graph.ctx, parameter_overrides=P(
@@ -214,7 +242,7 @@ def test_controller_defers_until_the_reference_covers_its_horizon(graph, P, SIM)
     ref_pub = test.create_publisher(JointTrajectory, "/gait_reference", common.REFERENCE_QOS)
     got: list[JointState] = []
     test.create_subscription(JointState, "/hip/command", got.append, 10)
-    assert graph.spin_until(lambda: state_pub.get_subscription_count() == 1 and
+    assert graph.spin_until(lambda: state_pub.get_subscription_count() >= 1 and
                             ref_pub.get_subscription_count() == 1, 2.0)
     w = cv.JointStateWriter(JOINTS)
     state_pub.publish(w.fill(0, np.zeros(2), np.zeros(2), np.zeros(2)))
@@ -289,3 +317,36 @@ def test_runtime_swap_is_bumpless(graph, P, SIM, kind, change) -> None:
     # The steps at the swap are of the size of those before it (a bump would be ~ the
     # feedforward or kp e, several times larger).
     assert np.max(steps[n_swap - 2:n_swap + 2]) < 2.5 * before, (steps[n_swap - 3:n_swap + 3], before)
+
+
+@pytest.mark.parametrize("kind, change", [
+    ("gpc", {"lambda": 1.0e-4}),     # the issue's retune: -2.8 -> -61.8 N m before take_over
+    ("gpc", {"ki": 300.0, "nu": 3}),
+    ("pid", {"kp": 250.0, "kd": 6.0}),
+])
+def test_runtime_swap_is_bumpless_with_sensor_noise(graph, P, SIM, kind, change) -> None:
+    """With sensor noise on (the default), the command step at a run-time swap is not larger
+    than the p99 of the sample-to-sample command change in the same run."""
+    from rclpy.parameter import Parameter
+    plant, ctls = build(graph, P, SIM, kind, duration_s=3.0)
+    hip = ctls[0]
+    rec = graph.recorder({"/hip/command": JointState})
+    assert graph.spin_until(lambda: plant.stamp_ns >= int(1.5e9), 60.0)
+    result = hip.set_parameters_atomically([Parameter(k, value=v) for k, v in change.items()])
+    assert result.successful, result.reason
+    last_old = hip._last_stamp_ns      # the last state the old controller answered
+    assert graph.spin_future(plant.done, 60.0)
+    graph.spin_until(lambda: len(rec.data["/hip/command"]) >= plant.k, 2.0)
+    stamps = np.array([cv.time_to_ns(m.header.stamp) for m in rec.data["/hip/command"]])
+    u = np.array([m.effort[0] for m in rec.data["/hip/command"]])
+    i = int(np.flatnonzero(stamps == last_old)[0])
+    steps = np.abs(np.diff(u[stamps >= int(0.5e9)]))
+    p99 = float(np.percentile(steps, 99))
+    step = abs(u[i + 1] - u[i])
+    assert step <= p99, (step, p99, u[i - 2:i + 3])
+    # The retune did take effect, and a second set to the same values changes nothing.
+    assert all(hip.parameter_values[k] == v for k, v in change.items())
+    ctl_before = hip.controller
+    assert hip.set_parameters_atomically(
+        [Parameter(k, value=v) for k, v in change.items()]).successful
+    assert hip.controller is ctl_before

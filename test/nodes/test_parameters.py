@@ -85,13 +85,48 @@ def test_checks_convert_and_state_rules() -> None:
     (LegPlantNode, dict(command_joints=["hip", "ankle"]), r"'command_joints'"),
     (LegPlantNode, dict(watchdog_periods=0), r"'watchdog_periods' = 0 is invalid: must be an "
                                              r"integer >= 1"),
+    # safety bounds (MAX_WATCHDOG_S, MAX_RECOVERY_S, COMMAND_RANGE_MARGIN, the motor's peak)
+    (LegPlantNode, dict(watchdog_periods=100000), r"'watchdog_periods' = 100000 is invalid: "
+                                                  r"watchdog_periods / rate_hz = 100000 / 100 Hz"
+                                                  r" = 1000 s must be <= 0.25 s \(at most 25 "
+                                                  r"periods at this rate\)"),
+    (LegPlantNode, dict(watchdog_periods=26), r"'watchdog_periods' = 26 .* must be <= 0.25 s"),
+    (LegPlantNode, dict(rate_hz=1000.0, watchdog_periods=251), r"'watchdog_periods' = 251 .*"
+                                                                r"at most 250 periods"),
+    (LegPlantNode, dict(recovery_periods=100000), r"'recovery_periods' = 100000 is invalid: "
+                                                  r"recovery_periods / rate_hz = .* must be <= "
+                                                  r"0.5 s"),
+    (LegPlantNode, dict(max_abs_command=[1e308, 1.0]), r"'max_abs_command' = \[1e\+308, 1.0\] "
+                                                       r"is invalid: element 0 \(hip\) = "
+                                                       r"1e\+308 must be <= 1.5 x the hip "
+                                                       r"drive's range = 111.2 N m \(peak torque "
+                                                       r"r Kt I_max = 74.16 N m\)"),
+    (LegPlantNode, dict(max_abs_command=[100.0, 24.8]), r"element 1 \(knee\) = 24.8 must be "
+                                                        r"<= 1.5 x the knee drive's range = 24.72"),
+    (LegPlantNode, dict(command_mode="voltage", max_abs_command=[52.0, 10.0]),
+     r"element 0 \(hip\) = 52 must be <= 1.5 x the hip drive's range = 51.3 V \(voltage limit "
+     r"= 34.2 V\)"),
+    (LegPlantNode, dict(max_abs_command=[math.inf, 1.0]), r"'max_abs_command' = \[inf, 1.0\] is "
+                                                          r"invalid: .*finite"),
+    (GpcControllerNode, dict(u_max_Nm=math.inf), r"'u_max_Nm' = inf is invalid: must be a "
+                                                 r"finite number"),
+    (GpcControllerNode, dict(u_min_Nm=-math.inf), r"'u_min_Nm' = -inf is invalid"),
+    (GpcControllerNode, dict(u_max_Nm=1e6), r"'u_max_Nm' = 1000000.0 is invalid: must be within "
+                                            r"\+-74.16 N m, the peak joint torque of hip_motor"),
+    (PidControllerNode, dict(u_min_Nm=-80.0), r"'u_min_Nm' = -80.0 is invalid: must be within "
+                                              r"\+-74.16 N m"),
+    (PidControllerNode, {"hip_motor.current_limit_A": 10.0, "u_max_Nm": 74.16},
+     r"'u_max_Nm' = 74.16 is invalid: must be within \+-30.9 N m"),
     (GaitReferenceNode, dict(subject="nobody"), r"'subject' = 'nobody' is invalid: .*not in "
                                                 r"the shipped data set"),
     (GaitReferenceNode, dict(point_spacing_s=-0.02), r"'point_spacing_s' = -0.02"),
 ])
 def test_invalid_startup_parameter_is_refused(ros_context, P, cls, overrides, pattern) -> None:
+    args = []
+    if cls in (GpcControllerNode, PidControllerNode) and "joint" not in overrides:
+        args = [f"{cls.kind}_hip"]  # a controller has no default joint: its name gives it
     with pytest.raises(prm.ParameterError, match=pattern):
-        cls(context=ros_context, parameter_overrides=P(**overrides))
+        cls(*args, context=ros_context, parameter_overrides=P(**overrides))
 
 
 def test_non_finite_model_file_is_refused(ros_context, tmp_path) -> None:
@@ -109,7 +144,8 @@ def test_non_finite_model_file_is_refused(ros_context, tmp_path) -> None:
 
 
 def test_main_exits_2_and_names_the_parameter(capsys) -> None:
-    rc = gpc_controller.main(["gpc_controller", "--ros-args", "-p", "lambda:=-1.0"])
+    rc = gpc_controller.main(["gpc_controller", "--ros-args", "-r", "__node:=gpc_hip",
+                              "-p", "lambda:=-1.0"])
     assert rc == 2
     assert "parameter 'lambda' = -1.0 is invalid" in capsys.readouterr().err
 
@@ -174,6 +210,98 @@ def test_runtime_plant_watchdog_change(ros_context) -> None:
     res = node.set_parameters([Parameter("max_abs_command", value=[1.0])])[0]
     assert not res.successful and "'max_abs_command' = [1.0]" in res.reason
     node.destroy_node()
+
+
+def test_safety_bounds_at_their_limits_are_accepted(ros_context, P) -> None:
+    # the shipped configs' values and the bounds themselves
+    for over, watchdog in [(dict(watchdog_periods=25, recovery_periods=50), 25),
+                           (dict(rate_hz=1000.0, watchdog_periods=250, recovery_periods=500,
+                                 max_abs_command=[111.24, 24.72]), 250)]:
+        node = LegPlantNode(context=ros_context, parameter_overrides=P(**over))
+        assert node._watchdog_periods == watchdog
+        node.destroy_node()
+    node = GpcControllerNode("gpc_knee", context=ros_context,
+                             parameter_overrides=P(u_min_Nm=-16.48, u_max_Nm=16.48))
+    assert (node.common.u_min_Nm, node.common.u_max_Nm) == (-16.48, 16.48)
+    node.destroy_node()
+
+
+def test_torque_limits_default_to_the_configured_motor(ros_context, P) -> None:
+    # knee: r Kt I_max = 50 x 0.0206 x 12 = 12.36 N m
+    node = PidControllerNode("pid_knee", context=ros_context,
+                             parameter_overrides=P(**{"knee_motor.current_limit_A": 12.0}))
+    assert (node.common.u_min_Nm, node.common.u_max_Nm) == (-12.36, 12.36)
+    res = node.set_parameters([Parameter("u_max_Nm", value=16.48)])[0]
+    assert not res.successful and "'u_max_Nm' = 16.48 is invalid: must be within +-12.36 N m" \
+        in res.reason
+    node.destroy_node()
+
+
+def test_runtime_safety_bound_refusals_keep_the_old_value(ros_context) -> None:
+    plant = LegPlantNode(context=ros_context)
+    old_limits = plant._max_abs
+    for param, pattern in [
+        (Parameter("watchdog_periods", value=100000), "watchdog_periods / rate_hz = 100000 / "
+                                                      "100 Hz = 1000 s must be <= 0.25 s"),
+        (Parameter("watchdog_periods", value=26), "must be <= 0.25 s"),
+        (Parameter("recovery_periods", value=100000), "recovery_periods / rate_hz = 100000 / "
+                                                      "100 Hz = 1000 s must be <= 0.5 s"),
+        (Parameter("max_abs_command", value=[1e308, 1.0]), "element 0 (hip) = 1e+308 must be "
+                                                           "<= 1.5 x the hip drive's range"),
+    ]:
+        res = plant.set_parameters([param])[0]
+        assert not res.successful and pattern in res.reason, res.reason
+    assert plant._watchdog_periods == 10 and plant._recovery_periods == 3
+    assert plant._max_abs == old_limits
+    assert plant.get_parameter("watchdog_periods").value == 10
+    assert plant.get_parameter("recovery_periods").value == 3
+    assert list(plant.get_parameter("max_abs_command").value or []) == []
+    plant.destroy_node()
+
+    ctl = GpcControllerNode("gpc_hip", context=ros_context)
+    old = ctl.controller
+    for param, pattern in [
+        (Parameter("u_max_Nm", value=math.inf), "'u_max_Nm' = inf is invalid: must be a finite "
+                                                "number"),
+        (Parameter("u_max_Nm", value=1e6), "'u_max_Nm' = 1000000.0 is invalid: must be within "
+                                           "+-74.16 N m"),
+        (Parameter("u_min_Nm", value=-1e6), "'u_min_Nm' = -1000000.0 is invalid"),
+    ]:
+        res = ctl.set_parameters([param])[0]
+        assert not res.successful and pattern in res.reason, res.reason
+        assert ctl.controller is old
+    assert ctl.get_parameter("u_max_Nm").value == 74.16
+    assert ctl.common.u_max_Nm == 74.16 and ctl.parameter_values["u_min_Nm"] == -74.16
+    ctl.destroy_node()
+
+
+def test_set_to_the_value_in_force_changes_nothing(ros_context) -> None:
+    node = GpcControllerNode("gpc_knee", context=ros_context)
+    old = node.controller
+    # the same values (an int for a float converts to the same value): no rebuild
+    res = node.set_parameters_atomically([Parameter("lambda", value=1.41e-3),
+                                          Parameter("n2", value=17),
+                                          Parameter("ki", value=500)])
+    assert res.successful and node.controller is old
+    assert node.set_parameters([Parameter("u_max_Nm", value=16.48)])[0].successful
+    assert node.controller is old
+    # one changed value among same ones: one rebuild, with only that name changed
+    seen = []
+    node.on_controller_replaced = lambda values: seen.append(values["ki"])
+    res = node.set_parameters_atomically([Parameter("lambda", value=1.41e-3),
+                                          Parameter("ki", value=400.0)])
+    assert res.successful and node.controller is not old and seen == [400.0]
+    node.destroy_node()
+
+    plant = LegPlantNode(context=ros_context)
+    calls = []
+    apply = plant._updater._apply
+    plant._updater._apply = lambda values, changed: (calls.append(changed), apply(values, changed))
+    assert plant.set_parameters([Parameter("watchdog_periods", value=10)])[0].successful
+    assert calls == []
+    assert plant.set_parameters([Parameter("watchdog_periods", value=12)])[0].successful
+    assert calls == [frozenset({"watchdog_periods"})] and plant._watchdog_periods == 12
+    plant.destroy_node()
 
 
 def test_int_for_float_and_yaml_empty_list_are_accepted(ros_context, tmp_path) -> None:

@@ -97,7 +97,8 @@ def test_miss_log_holds_every_missed_step_of_the_run(graph, P, tmp_path) -> None
     log_path = tmp_path / "misses.csv"
     ctx = graph.ctx
     plant = graph.add(LegPlantNode(context=ctx, parameter_overrides=P(
-        timing_mode="realtime", watchdog_periods=1000, recovery_periods=RECOVERY,
+        # the longest watchdog allowed (0.25 s at 100 Hz); misses count in the safe state too
+        timing_mode="realtime", watchdog_periods=25, recovery_periods=RECOVERY,
         miss_log_path=str(log_path))))
     graph.add(GaitReferenceNode(context=ctx, parameter_overrides=P()))
     ctls = {j: graph.add(GpcControllerNode(f"gpc_{j}", joint=j, context=ctx,
