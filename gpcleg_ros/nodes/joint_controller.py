@@ -224,6 +224,10 @@ def input_safety_specs() -> list[Spec]:
         Spec("state_gap_s", 0.5, "a gap in the state stream longer than this (plant restart, "
              "long stall) re-initialises the controller from the measured state",
              floating(gt=0.0, le=60.0), unit="s"),
+        Spec("reinit_blend_s", 0.5, "after a re-initialisation (state gap, new plant) the "
+             "reference is blended in from the measured angle over this time (quintic), so "
+             "the joint is led back to the gait instead of being thrown at it", floating(
+                 ge=0.0, le=10.0), unit="s"),
         Spec("reference.position_margin_rad", DEFAULT_POSITION_MARGIN_RAD, "a reference point "
              "beyond the joint limits by more than this is implausible: the whole message is "
              "refused", floating(ge=0.0, le=1.0), unit="rad"),
@@ -283,9 +287,14 @@ def _param_value(v: Any) -> Any:
     return list(v) if isinstance(v, tuple) else v
 
 
+#: A gap of up to this many lost states is stepped through (_catch_up); a longer one is not
+#: (at 1 kHz 100 steps cost ~1 ms; state_gap_s re-initialises beyond it anyway).
+CATCH_UP_MAX_PERIODS = 100
+
+
 #: Run-time parameters that change only how inputs are checked, not the controller.
 INPUT_PARAMETERS = frozenset({
-    "stamp_tolerance_s", "state_gap_s", "reference.position_margin_rad",
+    "stamp_tolerance_s", "state_gap_s", "reinit_blend_s", "reference.position_margin_rad",
     "reference.max_velocity_rad_s", "reference.max_acceleration_rad_s2",
     "reference.max_point_spacing_s", "reference.max_span_s"})
 
@@ -370,6 +379,10 @@ class JointControllerNode(Node):
         self._ref_limits = reference_limits(values, self.joint, self._motor)
         self._designer = DesignWorker()
         self._reverting = False
+        self._blend: tuple[int, int, float] | None = None   # (start ns, end ns, angle rad)
+        self._last_torque = 0.0       # the last torque command, N m (before volts)
+        self.caught_up = 0            # lost states the controller stepped through
+        self._blend_ns = int(values["reinit_blend_s"] * 1e9)
         self._step_time_sum = 0.0
         self._step_time_max = 0.0
         self._held_since_diag = 0
@@ -515,6 +528,7 @@ class JointControllerNode(Node):
         self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
         self._gap_ns = int(values["state_gap_s"] * 1e9)
         self._state_pin.release_after_s = values["state_gap_s"]
+        self._blend_ns = int(values["reinit_blend_s"] * 1e9)
 
     def _check_horizon(self, preview: int) -> None:
         """Refuse a controller whose preview (samples) reaches past what the reference covers
@@ -807,9 +821,16 @@ class JointControllerNode(Node):
             self.controller.reset(y)
             self._hold_y = y
             self._started = True
+            if self.reinits:
+                # Re-initialised (not the first start, whose reference the gait_reference's
+                # ramp_time_s shapes): lead the reference in from where the joint is.
+                self._blend = (stamp, stamp + self._blend_ns, y)
         if (self._ref_backlog is not None or self._ref_ready is not None) and \
                 self._covering(stamp) is None:
             self._take_backlog()   # the waiting message is needed now
+        last = self._last_stamp_ns
+        if last is not None and stamp - last > self._ts_ns and not self.voltage_mode:
+            self._catch_up(last, stamp, y)
         w = self._window(stamp)
         if w is None:
             w = self._held_window(stamp, y)
@@ -824,6 +845,8 @@ class JointControllerNode(Node):
             self._ref_ok = True
             self.get_logger().info("reference covers the horizon again")
         j = self.joint_index
+        if self._blend is not None:
+            w = self._blended(w, stamp)
         u_ff = self.feedforward(w) if self._segments else 0.0
         if self.voltage_mode:
             # Saturate to the torque the drive can deliver at this speed, not only to
@@ -851,6 +874,7 @@ class JointControllerNode(Node):
         if saturated:
             self.saturated_steps += 1
         self._last_y = y
+        self._last_torque = out.u
         # What the controller itself contributed (the feedforward is recomputed by the next
         # controller): a swapped-in controller continues from it without a bump.
         self._last_u = out.u - u_ff
@@ -866,6 +890,43 @@ class JointControllerNode(Node):
             self._backlog_stage()
         if self._diag_due:
             self.publish_diagnostics()
+
+    def _catch_up(self, last: int, stamp: int, y: float) -> None:
+        """States between ``last`` and ``stamp`` never came (a stall; newest-only reading):
+        step the controller through them, without answering, as the plant ran them: the angle
+        interpolated, the command forced to the one the plant held. Its memory then stays one
+        sample per period; skipping them would read two periods of motion as one and throw
+        the command to its limit (measured: 2.6 -> 74 -> -24 N m after one lost state)."""
+        gap, ts = stamp - last, self._ts_ns
+        m = gap // ts
+        if gap % ts or m - 1 > CATCH_UP_MAX_PERIODS:
+            return
+        j, y0, hold = self.joint_index, self._last_y, self._last_torque
+        for i in range(1, m):
+            t = last + i * ts
+            w = self._window(t)
+            if w is None:
+                w = self._held_window(t, y)
+            if self._blend is not None:
+                w = self._blended(w, t)
+            u_ff = self.feedforward(w) if self._segments else 0.0
+            self.controller.step(y0 + (y - y0) * i / m, w[:, j], u_ff, (hold, hold))
+        self.caught_up += m - 1
+
+    def _blended(self, w: np.ndarray, stamp: int) -> np.ndarray:
+        """The window with this joint's reference blended in from the angle measured at the
+        re-initialisation (quintic smoothstep over reinit_blend_s; a copy, the table stays)."""
+        start, end, y0 = self._blend
+        if stamp >= end:
+            self._blend = None
+            return w
+        t = stamp + np.arange(w.shape[0], dtype=np.int64) * self._ts_ns
+        x = np.clip((t - start) / max(end - start, 1), 0.0, 1.0)
+        sm = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        out = w.copy()
+        j = self.joint_index
+        out[:, j] = y0 + sm * (w[:, j] - y0)
+        return out
 
     def destroy_node(self) -> None:
         self._designer.close()
@@ -924,6 +985,7 @@ class JointControllerNode(Node):
             "foreign_state_writers": ", ".join(f"{n}: {c}" for n, c in st.refused.items()),
             "superseded_states": st.superseded,
             "design_pending": self._designer.busy,
+            "caught_up_states": self.caught_up,
         }
         values.update(self.guard.values())
         values.update(self.controller_summary())

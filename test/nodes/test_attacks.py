@@ -259,8 +259,7 @@ def test_runtime_parameter_attack_is_refused_or_reported(drill, case) -> None:
 # ---- 10: a typo'd parameters file ----------------------------------------------------------
 #: (node started, the one typo in its file): each typo alone, so each must be caught by itself.
 TYPO_CASES = [("leg_plant", "watchdog_period"), ("leg_plant", "knee_motor.gear_ration"),
-              ("gpc_hip", "lamda"), ("gpc_knee", "knee_motor.gear_ration"),
-              ("gpc_knee", "gpc_kne")]
+              ("gpc_hip", "lamda"), ("gpc_knee", "knee_motor.gear_ration")]
 
 
 @pytest.mark.parametrize("node, typo", TYPO_CASES)
@@ -278,6 +277,25 @@ def test_typod_params_file_is_refused_at_start_up(tmp_path, node, typo) -> None:
         else:
             pytest.fail(f"{node} started with {typo!r} in its parameters file (no "
                         "ParameterError)")
+    finally:
+        if made is not None:
+            made.destroy_node()
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_a_misspelt_section_is_reported_and_the_name_gives_the_joint(tmp_path) -> None:
+    """``gpc_kne:`` instead of ``gpc_knee:``: the node gpc_knee has no section of its own.
+    It says so (and which sections the file has), and drives the knee, as its name says; it
+    no longer starts as a second hip controller on the default joint."""
+    bad = at.typo_params_file(CONFIG, tmp_path / "typo.yaml", ["gpc_kne"])
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(bad)])
+    made = None
+    try:
+        made = GpcControllerNode("gpc_knee", context=ctx)
+        assert made.joint == "knee"
+        warnings = " ".join(made.params_file_warnings)
+        assert "gpc_knee" in warnings and "gpc_kne" in warnings, warnings
     finally:
         if made is not None:
             made.destroy_node()

@@ -127,3 +127,82 @@ def test_miss_log_in_a_missing_directory_is_refused_at_start(ros_context, P, tmp
     bad = tmp_path / "no_such_dir" / "misses.csv"
     with pytest.raises(ParameterError, match="miss_log_path.*directory does not exist"):
         LegPlantNode(context=ros_context, parameter_overrides=P(miss_log_path=str(bad)))
+
+
+def test_a_long_design_is_built_off_the_control_path(graph, P) -> None:
+    """A horizon the reference does not cover is refused at once; a long design (N2 = 290,
+    ~0.5 s to build) is built in a worker thread while the old controller keeps answering,
+    then swapped in; a design that fails there sets its parameters back and says so."""
+    from rclpy.parameter import Parameter
+
+    plant, _, ctls = _realtime_graph(graph, P, gait={"horizon_s": 3.0})
+    hip = ctls["hip"]
+    assert graph.spin_until(lambda: plant.safe == [False, False], 5.0), plant.safe
+    graph.spin_for(0.3)
+    r = hip.set_parameters([Parameter("n2", value=1000)])[0]
+    assert not r.successful and "longer than the reference covers ahead" in r.reason
+    old = hip.controller
+    t0 = time.monotonic()
+    r = hip.set_parameters([Parameter("n2", value=290)])[0]
+    assert r.successful and time.monotonic() - t0 < 0.2 and hip._designer.busy
+    assert hip.controller is old                       # still the old one, still answering
+    answered = hip.answered
+    assert graph.spin_until(lambda: hip.controller is not old, 30.0)
+    assert hip.answered > answered and hip.controller.preview_samples == 290
+    assert hip.parameter_values["n2"] == 290
+
+    def fail(values, *args):
+        raise ParameterError("model/GPC design", values["n2"], "refused for the test")
+    hip.build_controller = fail
+    cur = hip.controller
+    assert hip.set_parameters([Parameter("n2", value=280)])[0].successful
+    assert graph.spin_until(lambda: not hip._designer.busy and
+                            hip.get_parameter("n2").value == 290, 30.0)
+    assert hip.controller is cur and hip.parameter_values["n2"] == 290
+    status = hip.diagnostics_status()
+    assert status.level == b"\x01" and "refused after its design" in status.message
+
+
+def test_a_command_stamped_far_from_its_state_is_refused_as_a_bad_stamp(graph, P) -> None:
+    """Not a late answer but a stamp nowhere near the state it should answer (beyond
+    stamp_tolerance_s): refused with its own reason and counted; the next good command is
+    taken as always."""
+    plant, _, _ = _realtime_graph(graph, P)
+    assert graph.spin_until(lambda: plant.safe == [False, False], 5.0), plant.safe
+    for offset_s in (1e6, -5.0):
+        msg = JointState(name=["hip"], effort=[1.0])
+        cv.ns_to_time(plant.stamp_ns + int(offset_s * 1e9), msg.header.stamp)
+        assert plant._on_command(0, msg) is False
+        assert "from the state it should answer (tolerance 1 s)" in plant.last_rejection[0]
+    assert plant.bad_stamps == [2, 0] and plant.late == [plant.late[0], plant.late[1]]
+    values = cv.diagnostic_values(plant.diagnostics_statuses()[1])
+    assert values["bad_stamps"] == "2"
+    ok = JointState(name=["hip"], effort=[1.0])
+    cv.ns_to_time(plant.stamp_ns, ok.header.stamp)
+    assert plant._on_command(0, ok) is True
+
+
+def test_foreign_writer_action_safe_brakes_the_joint_while_it_publishes(graph, P) -> None:
+    """With foreign_writer_action = safe, a second writer on /hip/command puts the hip in its
+    safe state while it publishes (ERROR naming it); the knee is not affected, and the hip
+    recovers once it stops."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    plant, _, _ = _realtime_graph(graph, P)
+    assert graph.spin_until(lambda: plant.safe == [False, False], 5.0), plant.safe
+    assert plant.set_parameters_atomically(
+        [Parameter("foreign_writer_action", value="safe")]).successful
+    node = graph.add(rclpy.create_node("intruder", context=graph.ctx))
+    pub = node.create_publisher(JointState, "/hip/command", 10)
+    writer = cv.CommandWriter("hip")
+    timer = node.create_timer(0.005, lambda: pub.publish(writer.fill(plant.stamp_ns, 50.0)))
+    assert graph.spin_until(lambda: plant.safe[0], 3.0), "the hip did not go safe"
+    graph.spin_for(0.3)
+    assert plant.safe[0] and not plant.safe[1]
+    hip = plant.diagnostics_statuses()[1]
+    assert hip.level == b"\x02" and "foreign writer 'intruder'" in hip.message
+    assert "safe state while it publishes" in hip.message
+    assert plant.foreign_safe_periods[0] > 10
+    timer.cancel()
+    assert graph.spin_until(lambda: not plant.safe[0], 5.0), "no recovery"
+    assert plant._pins[0].pinned_node == "gpc_hip"

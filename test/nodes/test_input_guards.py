@@ -1,0 +1,158 @@
+"""What a controller believes of its inputs, in process on the realtime graph: stamps, a
+restarted plant, implausible references, and an exception in a callback.
+
+(Attacks from other nodes, refused by writer pinning, are in test_attacks.py and
+test_faults_processes.py; the plant's side of pinning in test_lockstep.py.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import rclpy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from gpcleg_ros import conversions as cv
+from gpcleg_ros.core.leg import JOINT_LIMITS_RAD, JOINTS
+from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.gait_reference import GaitReferenceNode
+from gpcleg_ros.nodes.gpc_controller import GpcControllerNode
+from gpcleg_ros.nodes.leg_plant import LegPlantNode
+
+pytestmark = pytest.mark.slow
+
+U_MAX = {"hip": 74.16, "knee": 16.48}
+
+
+def _graph(graph, P):
+    ctx = graph.ctx
+    plant = graph.add(LegPlantNode(context=ctx, parameter_overrides=P(diagnostics_period_s=0.1)))
+    ref = graph.add(GaitReferenceNode(context=ctx, parameter_overrides=P()))
+    ctls = {j: graph.add(GpcControllerNode(f"gpc_{j}", joint=j, context=ctx,
+                                           parameter_overrides=P(diagnostics_period_s=0.1)))
+            for j in JOINTS}
+    assert graph.spin_until(lambda: plant.safe == [False, False], 10.0), plant.safe
+    graph.spin_for(0.3)
+    return plant, ref, ctls
+
+
+def test_a_state_stamped_far_ahead_is_refused_and_blocks_nothing(graph, P) -> None:
+    """Through the plant's own writer (the pinned one): a state stamped 1e6 s ahead is refused
+    and counted; the real states after it are answered as before."""
+    plant, _, ctls = _graph(graph, P)
+    hip = ctls["hip"]
+    w = cv.JointStateWriter(JOINTS)
+    answered = hip.answered
+    plant._js_pub.publish(w.fill(plant.stamp_ns + 10**15, np.zeros(2), np.zeros(2),
+                                 np.zeros(2)))
+    assert graph.spin_until(lambda: hip.bad_stamps == 1, 5.0)
+    assert "from this node's clock" in hip.last_error
+    status = hip.diagnostics_status()
+    assert status.level == b"\x01" and "stamp" in status.message
+    assert graph.spin_until(lambda: hip.answered >= answered + 30, 5.0)
+    assert hip._last_stamp_ns <= plant.stamp_ns
+    assert not plant.safe[0]
+
+
+def test_a_restarted_plant_meets_reinitialised_controllers(graph, P) -> None:
+    """The plant dies and a new one starts (new writer, new GID): the controllers re-pin it
+    after state_gap_s and start again from the measured angle, not from their old state."""
+    plant, _, ctls = _graph(graph, P)
+    graph.spin_for(1.0)
+    graph.remove(plant)
+    graph.spin_for(0.8)             # > state_gap_s = 0.5 s without states
+    cmds = graph.recorder({"/hip/command": JointState, "/knee/command": JointState})
+    new = graph.add(LegPlantNode("leg_plant", context=graph.ctx, parameter_overrides=P()))
+    assert graph.spin_until(lambda: new.safe == [False, False], 10.0), new.safe
+    for j, ctl in ctls.items():
+        assert ctl.reinits >= 1, j
+        assert "another /joint_states writer" in ctl.last_reinit or "gap" in ctl.last_reinit
+        assert ctl._state_pin.stats.pins == 2
+    graph.spin_for(0.5)
+    for j in JOINTS:
+        u = np.array([m.effort[0] for m in cmds.data[f"/{j}/command"]])
+        assert len(u) > 20
+        # From the measured angle at rest: nothing at the limit (the stale state gave 15
+        # commands at -74 N m before this).
+        assert np.max(np.abs(u[:15])) < 0.9 * U_MAX[j], (j, u[:15])
+    q = new.plant.state.q_rad
+    assert np.all(q >= JOINT_LIMITS_RAD[:, 0]) and np.all(q <= JOINT_LIMITS_RAD[:, 1])
+
+
+@pytest.mark.parametrize("case, reason", [
+    ("velocity", "velocity"),
+    ("position", "position"),
+    ("spacing", "spacing"),
+    ("huge", "position"),
+    ("names", "must be exactly ['hip', 'knee']"),
+    ("future", "not within"),
+])
+def test_an_implausible_reference_is_refused_whole(graph, P, case, reason) -> None:
+    """Each kind of implausible reference: refused whole (the last good one stays in force),
+    counted and reported WARN with the reason; the command stays finite and in range."""
+    plant, _, ctls = _graph(graph, P)
+    node = graph.add(rclpy.create_node("bad_reference", context=graph.ctx))
+    pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
+    hip = ctls["hip"]
+    n = 30
+    t0 = plant.stamp_ns // 20_000_000 * 20_000_000
+    times = [i * 20_000_000 for i in range(n)]
+    pos, vel = np.zeros((n, 2)), np.zeros((n, 2))
+    names = list(JOINTS)
+    if case == "velocity":
+        vel[:, 0] = 1e300
+    elif case == "position":
+        pos[:, 0] = 3.0
+    elif case == "spacing":
+        times = [0, 10**18]
+        pos, vel = pos[:2], vel[:2]
+    elif case == "huge":
+        pos[:, 0] = 1e308 * np.where(np.arange(n) % 2, 1.0, -1.0)
+    elif case == "names":
+        names = ["knee", "hip"]
+    elif case == "future":
+        t0 += 10**15
+    msg = cv.TrajectoryWriter(names, len(times)).fill(t0, times, pos, vel)
+    segments = list(hip._segments)
+    before = hip.implausible_references + hip.bad_references
+    assert graph.spin_until(lambda: pub.get_subscription_count() >= 2, 5.0)
+    pub.publish(msg)
+    assert graph.spin_until(lambda: hip.implausible_references + hip.bad_references > before,
+                            5.0)
+    assert reason in hip.last_error, hip.last_error
+    assert all(a is b for a, b in zip(hip._segments, segments))   # never used
+    status = hip.diagnostics_status()
+    assert status.level >= b"\x01" and "reference refused" in status.message
+    graph.spin_for(0.5)
+    assert math.isfinite(hip.last_command) and abs(hip.last_command) <= U_MAX["hip"]
+    assert not plant.safe[0]
+
+
+def test_an_exception_in_a_callback_is_caught_reported_and_recovered(graph, P) -> None:
+    """The core controller raises (a bug, an input nobody foresaw) for 20 states: the node
+    does not die, reports ERROR naming the input and the error, the plant's watchdog brakes
+    the joint, and everything recovers by itself once the steps succeed again."""
+    plant, _, ctls = _graph(graph, P)
+    hip = ctls["hip"]
+    real_step = hip.controller.step
+    calls = {"n": 0}
+
+    def broken(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] <= 20:
+            raise RuntimeError("injected fault")
+        return real_step(*args, **kwargs)
+
+    hip.controller.step = broken
+    assert graph.spin_until(lambda: calls["n"] > 20, 5.0)
+    assert hip.guard.total == 20
+    assert "injected fault" in hip.guard.last_error
+    status = hip.diagnostics_status()
+    assert status.level == b"\x02" and "callback error" in status.message
+    assert "/joint_states" in status.message
+    assert plant.watchdog_trips[0] >= 1     # 20 periods unanswered > watchdog (10)
+    assert graph.spin_until(lambda: not plant.safe[0], 5.0), "no recovery"
+    assert graph.spin_until(lambda: hip.diagnostics_status().level == b"\x00", 5.0)
