@@ -10,7 +10,9 @@ caller does about the input (drop it, hold the last good one, go safe) stays the
 ``on_error`` is called with the input name and the exception.
 
 During shutdown (the context is no longer ok) an exception is the shutdown itself (a publish
-on a dead context): it is let through, and ``common.spin_factories`` ends the process cleanly.
+on a dead context): it is dropped quietly, not reported, and the spin loop ends as the
+context says. Let through, the EventsExecutor would log it as FATAL with a traceback, and a
+Ctrl-C would look like a crash.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ class CallbackGuard:
                 return fn(*args, **kwargs)
             except Exception as exc:  # noqa: BLE001 - the node boundary: nothing escapes
                 if not self._node.context.ok():
-                    raise
+                    return None   # the shutdown itself (module docstring)
                 self.report(input_name, exc)
                 return None
         return guarded  # type: ignore[return-value]

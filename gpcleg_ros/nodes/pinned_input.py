@@ -130,6 +130,7 @@ class WriterStats:
     last_refused_wall: float = -1.0        # time.monotonic() of the last refusal, s
     pins: int = 0                          # writers pinned so far (1 + re-pins)
     superseded: int = 0                    # newest_only: older messages of one drain skipped
+    unidentified: int = 0                  # dropped before a pin: writer not yet in the graph
     empty_rings: int = 0                   # doorbell rings that found the reader empty
 
     @property
@@ -269,6 +270,11 @@ class PinnedInput:
             data = ctypes.string_at(buf.buffer, buf.buffer_length)
             name = self.pinned_node if gid == pinned else self.writer_name(gid)
             if pinned is None and self.allowed and name not in self.allowed:
+                if name == UNKNOWN_WRITER:
+                    # Its node is not in the graph yet (discovery lags the first samples):
+                    # neither pinned nor called foreign; a later sample decides.
+                    self.stats.unidentified += 1
+                    continue
                 self._count_refusal(name)
                 continue
             if self.newest_only:
