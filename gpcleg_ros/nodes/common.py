@@ -97,11 +97,11 @@ def package_parameter_names() -> frozenset[str]:
     none), so a key there is an error only when no node knows it: this is that set."""
     from gpcleg_ros.core.leg import JOINTS
     from gpcleg_ros.nodes.bag_recorder import PARAMETER_NAMES as BAG_RECORDER_PARAMETERS
+    from gpcleg_ros.nodes.controller_params import controller_common_specs, joint_spec
     from gpcleg_ros.nodes.gait_reference import gait_reference_specs
     from gpcleg_ros.nodes.gpc_controller import gpc_specs
     from gpcleg_ros.nodes.identifier import identifier_specs
-    from gpcleg_ros.nodes.joint_controller import controller_common_specs, joint_spec
-    from gpcleg_ros.nodes.leg_plant import leg_plant_specs
+    from gpcleg_ros.nodes.leg_plant_params import leg_plant_specs
     from gpcleg_ros.nodes.pid_controller import pid_specs
     specs = leg_plant_specs() + gait_reference_specs() + identifier_specs()
     for j in JOINTS:

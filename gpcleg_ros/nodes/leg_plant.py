@@ -30,7 +30,8 @@ realtime
     (exact integer ns, t_start = ROS time at the first tick). When ticks are lost (the
     executor was busy for a period or more), the missing periods are integrated too, with the
     commands held and counted as misses and overruns: the emulated leg does not pause. A stall
-    longer than 0.5 s re-bases the clock instead (counted as a rebase).
+    longer than 0.5 s re-bases the clock instead (counted as a rebase), and the stamps
+    jump over the stall, so they stay on ROS time and the controllers see the gap.
 
 Safe state and watchdog (realtime): a joint whose last ``watchdog_periods`` periods brought no
 fresh valid command goes to the safe state: its drive applies 0 V with the windings shorted,
@@ -65,12 +66,10 @@ from __future__ import annotations
 
 import array
 import dataclasses
-import math
 import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -82,275 +81,26 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from gpcleg_ros import conversions as cv
-from gpcleg_ros.core.actuator import DEFAULT_MOTORS, DriveMode, MotorParams
-from gpcleg_ros.core.leg import JOINTS, LegParams
-from gpcleg_ros.core.plant import DEFAULT_SUBSTEP_S, LegPlant
-from gpcleg_ros.core.sensors import SensorParams
+from gpcleg_ros.core.actuator import DriveMode
+from gpcleg_ros.core.leg import JOINTS
+from gpcleg_ros.core.plant import LegPlant
 from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.guard import CallbackGuard
+# The parameters and the run statistics live in their own modules; their names are
+# re-exported here, where they were first defined.
+from gpcleg_ros.nodes.leg_plant_params import (  # noqa: F401
+    COMMAND_RANGE_MARGIN, FOREIGN_WRITER_ACTIONS, MAX_RECOVERY_S, MAX_WATCHDOG_S, TIMING_MODES,
+    LegPlantConfig, _build_physics, _writers, command_limits, leg_plant_specs)
 from gpcleg_ros.nodes.pinned_input import PinnedInput
-from gpcleg_ros.parameters import (ParameterError, RuntimeUpdater, Spec, boolean, choice,
-                                   declare, float_list, floating, integer, string,
-                                   string_list)
+from gpcleg_ros.nodes.plant_stats import (  # noqa: F401
+    MISS_LOG_HEADER, MISS_LOG_MAX_ROWS, RUN_STATS_SETTLE_S, DurationHistogram, run_summary,
+    write_miss_log_csv)
+from gpcleg_ros.parameters import ParameterError, RuntimeUpdater, declare
 
-TIMING_MODES = ("realtime", "lockstep")
-#: What a command from another writer than the pinned one does to its joint (writer pinning,
-#: nodes/pinned_input.py): refused and reported only, or also the joint to its safe state.
-FOREIGN_WRITER_ACTIONS = ("refuse", "safe")
-#: A foreign writer's joint status stays ERROR this long after its last refused message, s.
+
+#: A foreign writer's joint status stays ERROR, and a rejected command's WARN, this long after
+#: the last one, s (wall clock): the status says what is happening, the counters what happened.
 FOREIGN_REPORT_S = 2.0
-#: Run statistics start this long after every expected joint first left the safe state.
-RUN_STATS_SETTLE_S = 1.0
-#: Commands beyond this multiple of the drive's range (peak torque or voltage limit) are
-#: treated as faults and rejected; up to it they are accepted and the drive saturates them.
-COMMAND_RANGE_MARGIN = 1.5
-#: Longest watchdog time, s (watchdog_periods / rate_hz): until it trips, the joint's last
-#: command is held. A 25 N m command held on the hip (a = 1.45 kg m^2 with the reflected rotor
-#: inertia, identified) accelerates it at 17 rad/s^2: about 0.5 rad (30 deg) in 0.25 s, but
-#: 8.6 rad in 1 s, far past the joint's range. 0.25 s still rides out the executor and machine
-#: stalls measured here (up to 40-150 ms; the shipped configs use 0.1 s and 0.05 s).
-MAX_WATCHDOG_S = 0.25
-#: Longest recovery time, s (recovery_periods / rate_hz): the joint stays braked this long
-#: after its commands are back; more than half a stride (1.09 s) would leave the leg limp
-#: for the next step.
-MAX_RECOVERY_S = 0.5
-#: The miss log keeps at most this many rows (24 B each); later misses are only counted.
-MISS_LOG_MAX_ROWS = 1_000_000
-#: Header of the miss log CSV (``miss_log_path``).
-MISS_LOG_HEADER = (
-    "# leg_plant miss log: one row per missed step of the run-statistics window.\n"
-    "# from_s, to_s: CLOCK_MONOTONIC s. kind 0 = unanswered: the state published at from_s "
-    "had not got both commands at the tick to_s;\n"
-    "# kind 1 = lost tick: the timer tick due in (from_s, to_s] came a whole period late, its "
-    "period had no state to answer.\n"
-    "from_s,to_s,kind\n")
-
-_LEG_FIELDS = [f.name for f in dataclasses.fields(LegParams)]
-_LEG_UNITS = {"_m": "m", "_kg": "kg", "_kgm2": "kg m^2", "_Nms": "N m s/rad", "_Nm": "N m",
-              "_mps2": "m/s^2"}
-_LEG_POSITIVE = {"l1_m", "m1_kg", "m2_kg", "I1_kgm2", "I2_kgm2", "g_mps2"}
-_MOTOR_FIELDS = {
-    "rotor_inertia_kgm2": ("kg m^2", "gt"), "viscous_friction_Nms": ("N m s/rad", "ge"),
-    "torque_constant_NmA": ("N m/A", "gt"), "back_emf_Vs": ("V s/rad", "gt"),
-    "resistance_ohm": ("ohm", "gt"), "gear_ratio": ("", "gt"),
-    "supply_voltage_V": ("V", "gt"), "current_limit_A": ("A", "gt"),
-    "max_output_fraction": ("", "frac"),
-}
-_SENSOR_DEFAULTS = SensorParams()
-
-
-def _unit(name: str) -> str:
-    for suffix, unit in _LEG_UNITS.items():
-        if name.endswith(suffix):
-            return unit
-    return ""
-
-
-@dataclass(frozen=True)
-class LegPlantConfig:
-    """Validated plant node parameters (the physical overrides are in leg/motors/sensors)."""
-
-    rate_hz: float
-    timing_mode: str
-    command_mode: str
-    command_joints: tuple[str, ...]
-    watchdog_periods: int
-    recovery_periods: int
-    max_abs_command: tuple[float, float]
-    initial_position_rad: tuple[float, ...]
-    initial_velocity_rad_s: tuple[float, ...]
-    sensor_noise: bool
-    seed: int
-    substep_s: float
-    max_duration_s: float
-    lockstep_resend_s: float
-    clock_every_n_steps: int
-    diagnostics_period_s: float
-    executor: str
-    miss_log_path: str
-    hip_command_writers: tuple[str, ...] = ()
-    knee_command_writers: tuple[str, ...] = ()
-    foreign_writer_action: str = "refuse"
-    stamp_tolerance_s: float = 1.0
-
-
-def leg_plant_specs() -> list[Spec]:
-    """Every parameter of the plant node (name, default, unit, rule)."""
-    specs = [
-        Spec("rate_hz", 100.0, "control rate: one integration period dt = 1/rate_hz per state",
-             floating(gt=0.0, le=100000.0), unit="Hz", read_only=True),
-        Spec("timing_mode", "realtime", "realtime (wall-clock timer) or lockstep (publishes "
-             "/clock, steps when every expected command arrived)", choice(TIMING_MODES),
-             read_only=True),
-        Spec("command_mode", "torque", "command meaning: torque (current-controlled drive, "
-             "N m) or voltage (winding voltage, V)", choice([m.value for m in DriveMode]),
-             read_only=True),
-        Spec("command_joints", list(JOINTS), "joints whose command the plant expects; the "
-             "others stay in the safe state", string_list(options=JOINTS), read_only=True),
-        Spec("watchdog_periods", 10, "realtime: periods without a fresh valid command before "
-             "the joint goes to the safe state (watchdog_periods / rate_hz <= "
-             f"{MAX_WATCHDOG_S:g} s)", integer(ge=1, le=100000), unit="periods"),
-        Spec("recovery_periods", 3, "realtime: consecutive fresh valid commands that bring a "
-             f"joint out of the safe state (recovery_periods / rate_hz <= {MAX_RECOVERY_S:g} s)",
-             integer(ge=1, le=100000), unit="periods"),
-        Spec("max_abs_command", [], "per joint [hip, knee], the absolute command above which a "
-             f"command is rejected, each <= {COMMAND_RANGE_MARGIN} x the drive's range; empty = "
-             f"{COMMAND_RANGE_MARGIN} x the drive's range (peak torque r Kt I_max in torque "
-             "mode, voltage limit in voltage mode)",
-             float_list(length=(0, 2), element=floating(gt=0.0)), unit="N m or V"),
-        Spec("initial_position_rad", [0.0, 0.0], "initial joint angles [hip, knee] (model "
-             "angles)", float_list(length=2), unit="rad", read_only=True),
-        Spec("initial_velocity_rad_s", [0.0, 0.0], "initial joint velocities [hip, knee]",
-             float_list(length=2), unit="rad/s", read_only=True),
-        Spec("sensor_noise", True, "sensor model on (encoder noise + quantisation, effort "
-             "noise) or off (exact measurements)", boolean(), read_only=True),
-        Spec("seed", 0, "seed of the sensor noise generator", integer(ge=0), read_only=True),
-        Spec("substep_s", DEFAULT_SUBSTEP_S, "RK4 integration substep (dt must be a multiple)",
-             floating(gt=0.0), unit="s", read_only=True),
-        Spec("max_duration_s", 0.0, "stop stepping at this simulated time (0 = run forever)",
-             floating(ge=0.0), unit="s", read_only=True),
-        Spec("lockstep_resend_s", 1.0, "lockstep: re-publish the current /clock and state after "
-             "this wall time without progress", floating(gt=0.0), unit="s", read_only=True),
-        Spec("clock_every_n_steps", 1, "lockstep: publish /clock every n-th step only (fewer "
-             "callbacks per step at high rates; the gait reference's horizon_s must then exceed "
-             "the longest controller horizon by n/rate_hz)", integer(ge=1, le=1000),
-             unit="steps", read_only=True),
-        Spec("miss_log_path", "", "realtime: write the time window of every missed step of "
-             "the run statistics to this CSV file when the node is destroyed (empty = off; "
-             f"at most {MISS_LOG_MAX_ROWS} rows are kept)", string(), read_only=True),
-    ]
-    for name in _LEG_FIELDS:
-        default = getattr(LegParams(), name)
-        rule = floating(gt=0.0) if name in _LEG_POSITIVE else floating(ge=0.0)
-        specs.append(Spec(f"leg.{name}", default, f"leg parameter {name} (Table 1a)", rule,
-                          unit=_unit(name), read_only=True))
-    for j, joint in enumerate(JOINTS):
-        m = DEFAULT_MOTORS[j]
-        for name, (unit, kind) in _MOTOR_FIELDS.items():
-            rule = {"gt": floating(gt=0.0), "ge": floating(ge=0.0),
-                    "frac": floating(gt=0.0, le=1.0)}[kind]
-            specs.append(Spec(f"{joint}_motor.{name}", getattr(m, name),
-                              f"{joint} actuator {name} (default: {m.name})", rule, unit=unit,
-                              read_only=True))
-    s = _SENSOR_DEFAULTS
-    specs += [
-        Spec("sensors.encoder_counts_per_rev", int(s.encoder_counts_per_rev),
-             "encoder resolution", integer(ge=1), unit="counts/rev", read_only=True),
-        Spec("sensors.angle_noise_std_rad", float(s.angle_noise_std_rad),
-             "angle noise before quantisation", floating(ge=0.0), unit="rad", read_only=True),
-        Spec("sensors.effort_noise_std_Nm", [float(x) for x in s.effort_std()],
-             "effort noise [hip, knee]", float_list(length=2, element=floating(ge=0.0)),
-             unit="N m", read_only=True),
-        Spec("sensors.velocity_cutoff_Hz", float(s.velocity_cutoff_Hz),
-             "low-pass cut-off of the velocity estimate (0 = raw difference)",
-             floating(ge=0.0), unit="Hz", read_only=True),
-    ]
-    specs += [
-        Spec(f"{joint}_command_writers", [""], f"node names allowed to drive /{joint}/command; "
-             "the first of them whose valid command arrives is pinned, every other writer is "
-             "refused and reported (ERROR naming its node) until the pinned one leaves the "
-             "graph; [] or [''] = any node (the first valid writer is pinned)",
-             string_list(nonempty=False, unique=False), read_only=True)
-        for joint in JOINTS
-    ] + [
-        Spec("foreign_writer_action", "refuse", "a command from another writer than the "
-             "pinned one: refuse (refused, counted, reported) or safe (also the joint to its "
-             "safe state while the foreign writer publishes, recovering as after a watchdog "
-             "trip)", choice(FOREIGN_WRITER_ACTIONS)),
-        Spec("stamp_tolerance_s", 1.0, "a command stamped further than this from the state "
-             "it should answer is refused as a bad stamp (counted apart from late commands)",
-             floating(gt=0.0, le=3600.0), unit="s"),
-    ]
-    return specs + common.common_specs()
-
-
-def _writers(values: Sequence[str]) -> tuple[str, ...]:
-    """Allowed writer names from a parameter ([''] and [] both mean any)."""
-    return tuple(v for v in values if v)
-
-
-def _build_physics(values: dict[str, Any]) -> tuple[LegParams, tuple[MotorParams, ...],
-                                                    SensorParams]:
-    """LegParams, motors and SensorParams from the override parameters (core validates)."""
-    try:
-        leg = LegParams(**{n: values[f"leg.{n}"] for n in _LEG_FIELDS})
-    except ValueError as exc:
-        raise ParameterError("leg.*", {n: values[f"leg.{n}"] for n in _LEG_FIELDS},
-                             str(exc)) from None
-    motors = []
-    for j, joint in enumerate(JOINTS):
-        kw = {n: values[f"{joint}_motor.{n}"] for n in _MOTOR_FIELDS}
-        try:
-            motors.append(dataclasses.replace(DEFAULT_MOTORS[j], **kw))
-        except ValueError as exc:
-            raise ParameterError(f"{joint}_motor.*", kw, str(exc)) from None
-    try:
-        sensors = dataclasses.replace(
-            _SENSOR_DEFAULTS, enabled=values["sensor_noise"],
-            encoder_counts_per_rev=values["sensors.encoder_counts_per_rev"],
-            angle_noise_std_rad=values["sensors.angle_noise_std_rad"],
-            effort_noise_std_Nm=tuple(values["sensors.effort_noise_std_Nm"]),
-            velocity_cutoff_Hz=values["sensors.velocity_cutoff_Hz"])
-    except ValueError as exc:
-        raise ParameterError("sensors.*", values["sensors.angle_noise_std_rad"],
-                             str(exc)) from None
-    return leg, tuple(motors), sensors
-
-
-class DurationHistogram:
-    """Durations in ``BIN_S`` bins up to ``max_s`` plus one bin beyond, and the exact max.
-
-    ``add`` costs one index computation and a list increment (no allocation), so it can run
-    every step for a whole run. ``add_beyond`` counts an event that took longer than anything
-    measured (e.g. a command that never came): it ranks above every bin.
-    """
-
-    BIN_S = 2e-6
-
-    def __init__(self, max_s: float = 0.05) -> None:
-        self.n_bins = int(round(max_s / self.BIN_S))
-        self.counts = array.array("q", bytes(8 * (self.n_bins + 1)))  # int64, zeroed
-        self.n = 0
-        self.beyond = 0
-        self.max_s = 0.0
-        self._scale = 1.0 / self.BIN_S
-        self._top = 0                     # highest bin used by add()
-
-    def add(self, x_s: float) -> None:
-        i = int(x_s * self._scale)
-        if i > self.n_bins:
-            i = self.n_bins
-        elif i < 0:
-            i = 0
-        self.counts[i] += 1
-        self.n += 1
-        if x_s > self.max_s:
-            self.max_s = x_s
-            if i > self._top:
-                self._top = i
-
-    def add_beyond(self) -> None:
-        self.counts[self.n_bins] += 1
-        self.n += 1
-        self.beyond += 1
-
-    def percentiles(self, *ps: float) -> list[float]:
-        """Nearest-rank percentiles, s: the upper edge of the bin holding each (inf beyond)."""
-        if self.n == 0:
-            return [0.0 for _ in ps]
-        counts = np.frombuffer(self.counts, dtype=np.int64)
-        top = self._top + 1
-        cum = np.cumsum(counts[:top])
-        below = int(cum[-1])              # events in bins 0 .. _top (the rest: beyond)
-        out = []
-        for p in ps:
-            rank = max(1, math.ceil(p / 100.0 * self.n))
-            i = int(np.searchsorted(cum, rank)) if rank <= below else self.n_bins
-            if i >= self.n_bins:
-                out.append(self.max_s if self.beyond == 0 else float("inf"))
-            else:
-                out.append(min((i + 1) * self.BIN_S, self.max_s))
-        return out
 
 
 class LegPlantNode(Node):
@@ -366,7 +116,7 @@ class LegPlantNode(Node):
         leg, motors, sensors = _build_physics(values)
         self.motors = motors
         self.mode = DriveMode(values["command_mode"])
-        limits = self._command_limits(values, motors)
+        limits = command_limits(values, motors)
         values["max_abs_command"] = limits
         cfg = LegPlantConfig(**{f.name: values[f.name]
                                 for f in dataclasses.fields(LegPlantConfig)})
@@ -429,6 +179,7 @@ class LegPlantNode(Node):
         self.last_rejection = ["", ""]
         self.late = [0, 0]
         self.bad_stamps = [0, 0]          # commands stamped beyond stamp_tolerance_s
+        self._rejected_wall = [-1e9, -1e9]  # monotonic time of the last rejection, s
         self.foreign_safe_periods = [0, 0]  # periods held safe because of a foreign writer
         self._foreign_until_k = [-1, -1]  # foreign_writer_action safe: safe until this step
         self.duplicate_answers = [0, 0]   # a second valid answer to the same state
@@ -505,45 +256,12 @@ class LegPlantNode(Node):
             self._start_realtime()
 
     # ---- parameters ----------------------------------------------------------------------
-    def _command_limits(self, values: dict[str, Any], motors: Sequence[MotorParams]
-                        ) -> tuple[float, float]:
-        """The safety bounds, checked at start-up and on every run-time set (both call this):
-        watchdog and recovery times (MAX_WATCHDOG_S, MAX_RECOVERY_S) and max_abs_command
-        within COMMAND_RANGE_MARGIN x each drive's range; ParameterError naming the rule.
-        Returns the command limits [hip, knee]."""
-        rate = values["rate_hz"]
-        for name, bound in (("watchdog_periods", MAX_WATCHDOG_S),
-                            ("recovery_periods", MAX_RECOVERY_S)):
-            n = values[name]
-            if n / rate > bound * (1.0 + 1e-12):
-                raise ParameterError(name, n, f"{name} / rate_hz = {n} / {rate:g} Hz = "
-                                     f"{n / rate:g} s must be <= {bound:g} s (at most "
-                                     f"{int(bound * rate + 1e-9)} periods at this rate)")
-        torque = values["command_mode"] == DriveMode.TORQUE.value
-        given = values["max_abs_command"]
-        if given:
-            for j, (v, m) in enumerate(zip(given, motors)):
-                rng = m.peak_torque_Nm if torque else m.voltage_limit_V
-                bound = COMMAND_RANGE_MARGIN * rng
-                if not v <= bound * (1.0 + 1e-9):
-                    what = (f"peak torque r Kt I_max = {rng:.4g} N m" if torque
-                            else f"voltage limit = {rng:.4g} V")
-                    raise ParameterError("max_abs_command", given,
-                                         f"element {j} ({JOINTS[j]}) = {v:g} must be <= "
-                                         f"{COMMAND_RANGE_MARGIN:g} x the {JOINTS[j]} drive's "
-                                         f"range = {bound:.4g} {'N m' if torque else 'V'} "
-                                         f"({what})")
-            return (float(given[0]), float(given[1]))
-        if values["command_mode"] == DriveMode.TORQUE.value:
-            return tuple(COMMAND_RANGE_MARGIN * m.peak_torque_Nm for m in motors)  # type: ignore
-        return tuple(COMMAND_RANGE_MARGIN * m.voltage_limit_V for m in motors)  # type: ignore
-
     def _watchdog_s(self) -> float:
         """The watchdog time, s: a pinned writer silent this long may be replaced."""
         return self._watchdog_periods / self.cfg.rate_hz
 
     def _apply_runtime(self, values: dict[str, Any], changed: frozenset[str]) -> None:
-        limits = self._command_limits(values, self.motors)
+        limits = command_limits(values, self.motors)
         self._watchdog_periods = values["watchdog_periods"]
         self._recovery_periods = values["recovery_periods"]
         self._max_abs = limits
@@ -712,8 +430,13 @@ class LegPlantNode(Node):
         self._jit[self._jit_n % self._jit.size] = late * period
         self._jit_n += 1
         if due > self._max_catch_up:
-            # A long stall (debugger, suspend): re-base the wall clock instead of racing.
+            # A long stall (debugger, suspend): re-base the wall clock instead of racing, and
+            # let the stamps jump over the stall, so they stay on ROS time (the reference's
+            # time): the state stream then shows the gap it had, and the controllers
+            # re-initialise from the measured state (state_gap_s) instead of tracking a
+            # reference 0.5 s or more in their past.
             self.rebases += 1
+            self.start_ns += (due - 1) * self.dt_ns
             self._t0_wall = now - (self.k + 1) * period
             due = 1
         if self._run_active:
@@ -786,12 +509,7 @@ class LegPlantNode(Node):
             return 0
         rows = len(log) // 3
         try:
-            with open(self.cfg.miss_log_path, "w", encoding="ascii") as f:
-                f.write(MISS_LOG_HEADER)
-                for i in range(0, 3 * rows, 3):
-                    f.write(f"{log[i]:.9f},{log[i + 1]:.9f},{int(log[i + 2])}\n")
-                if self.miss_log_dropped:
-                    f.write(f"# {self.miss_log_dropped} later misses not kept\n")
+            write_miss_log_csv(self.cfg.miss_log_path, log, self.miss_log_dropped)
         except OSError as exc:
             self.get_logger().error(f"miss_log_path {self.cfg.miss_log_path!r}: cannot write "
                                     f"the miss log ({exc}); {rows} rows lost")
@@ -902,6 +620,7 @@ class LegPlantNode(Node):
                 cmd = cv.read_command(msg, JOINTS[j], self._max_abs[j], self._unit)
         except cv.MessageError as exc:
             self.rejected[j] += 1
+            self._rejected_wall[j] = time.monotonic()
             self.last_rejection[j] = str(exc)
             if self.rejected[j] == 1 or self.rejected[j] % 1000 == 0:
                 self.get_logger().warning(f"{JOINTS[j]} command rejected "
@@ -912,9 +631,11 @@ class LegPlantNode(Node):
             # message, not a late answer.
             self.bad_stamps[j] += 1
             self.rejected[j] += 1
+            self._rejected_wall[j] = time.monotonic()
+            off_s = (cmd.stamp_ns - self.stamp_ns) * 1e-9
             self.last_rejection[j] = (
-                f"command stamp {cmd.stamp_ns * 1e-9:.6f} s is {(cmd.stamp_ns - self.stamp_ns) * 1e-9:+.3f} s "
-                f"from the state it should answer (tolerance {self._stamp_tol_ns * 1e-9:g} s)")
+                f"command stamp {cmd.stamp_ns * 1e-9:.6f} s is {off_s:+.3f} s from the state "
+                f"it should answer (tolerance {self._stamp_tol_ns * 1e-9:g} s)")
             if self.bad_stamps[j] == 1 or self.bad_stamps[j] % 1000 == 0:
                 self.get_logger().warning(f"{JOINTS[j]} command refused: "
                                           f"{self.last_rejection[j]}")
@@ -936,24 +657,8 @@ class LegPlantNode(Node):
         """Whole-run statistics (realtime; module docstring), ms and counts; {} before."""
         if not self._run_active:
             return {}
-        lat, per, late = self.run_latency, self.run_period_error, self.run_lateness
-        lat50, lat99 = lat.percentiles(50, 99)
-        per50, per99 = per.percentiles(50, 99)
-        (late99,) = late.percentiles(99)
-        return {
-            "run_steps": self.run_steps, "run_step_misses": self.run_step_misses,
-            "run_miss_ratio": self.run_step_misses / self.run_steps if self.run_steps else 0.0,
-            "run_overruns": self.run_overruns,
-            "run_latency_p50_ms": lat50 * 1e3,
-            "run_latency_p99_ms": lat99 * 1e3,
-            "run_latency_max_ms": lat.max_s * 1e3,
-            "run_unanswered": lat.beyond,
-            "run_period_error_p50_ms": per50 * 1e3,
-            "run_period_error_p99_ms": per99 * 1e3,
-            "run_period_error_max_ms": per.max_s * 1e3,
-            "run_lateness_p99_ms": late99 * 1e3,
-            "run_lateness_max_ms": late.max_s * 1e3,
-        }
+        return run_summary(self.run_steps, self.run_step_misses, self.run_overruns,
+                           self.run_latency, self.run_period_error, self.run_lateness)
 
     # ---- diagnostics ---------------------------------------------------------------------
     def latency_stats(self) -> dict[str, float]:
@@ -983,7 +688,7 @@ class LegPlantNode(Node):
             message = f"running ({mode})"
         any_safe = any(self.safe[j] for j in self.expected)
         level = cv.WARN if (any_safe and self.running and not self.lockstep) or \
-            any(self.rejected) else cv.OK
+            any(self._rejected_recent(j) for j in (0, 1)) else cv.OK
         if any(self.watchdog_trips[j] and self.safe[j] for j in (0, 1)):
             level = cv.ERROR
         foreign = [j for j in self.expected if self._foreign_recent(j)]
@@ -1026,7 +731,7 @@ class LegPlantNode(Node):
                 jl, jm = cv.ERROR, "safe state (watchdog): drive 0 V, windings shorted"
             elif self.safe[j]:
                 jl, jm = cv.WARN, "safe state until the controller answers"
-            elif self.rejected[j]:
+            elif self._rejected_recent(j):
                 jl, jm = cv.WARN, f"commands rejected: {self.last_rejection[j]}"
             else:
                 jl, jm = cv.OK, "driven"
@@ -1047,6 +752,9 @@ class LegPlantNode(Node):
                  "at_limit_time_s": self.limit_steps[j] * dt},
                 hardware_id=joint))
         return statuses
+
+    def _rejected_recent(self, j: int) -> bool:
+        return time.monotonic() - self._rejected_wall[j] < FOREIGN_REPORT_S
 
     def _foreign_recent(self, j: int) -> bool:
         pin = self._pins.get(j)

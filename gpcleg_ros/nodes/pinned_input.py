@@ -182,6 +182,7 @@ class PinnedInput:
         self.newest_only = newest_only
         self._pinned_wall = 0.0
         self._names: dict[bytes, str] = {}
+        self._alive: set[bytes] = set()
         self._graph_at = -1.0
         self._rcl = _Rcl.get()
         reader_qos = QoSProfile(history=qos.history, depth=READER_DEPTH,
@@ -207,13 +208,16 @@ class PinnedInput:
         if now - self._graph_at < GRAPH_REFRESH_S:
             return
         self._graph_at = now
-        names = {}
+        names, alive = {}, set()
         for info in self._node.get_publishers_info_by_topic(self._topic):
+            gid = bytes(info.endpoint_gid[:_GID_SIZE])
+            alive.add(gid)
             # A remote node's name reaches the graph after its endpoints (ROS discovery
             # info): until then rmw says _NODE_NAME_UNKNOWN_; leave it out, ask again later.
             if info.node_name != UNKNOWN_NODE_NAME:
-                names[bytes(info.endpoint_gid[:_GID_SIZE])] = info.node_name
+                names[gid] = info.node_name
         self._names = names
+        self._alive = alive
 
     def writer_name(self, gid: bytes) -> str:
         """Node name of the writer ``gid`` ('<unknown writer>' if the graph does not show it)."""
@@ -229,7 +233,9 @@ class PinnedInput:
             return False
         self._graph_at = -1.0
         self._refresh_names()
-        return self.pinned_gid in self._names
+        # Among all endpoints, named or not yet: a writer whose name the graph does not know
+        # yet is still there.
+        return self.pinned_gid in self._alive
 
     def release(self) -> None:
         """Forget the pinned writer (the next accepted writer is pinned)."""

@@ -46,9 +46,14 @@ def test_a_state_stamped_far_ahead_is_refused_and_blocks_nothing(graph, P) -> No
     hip = ctls["hip"]
     w = cv.JointStateWriter(JOINTS)
     answered = hip.answered
-    plant._js_pub.publish(w.fill(plant.stamp_ns + 10**15, np.zeros(2), np.zeros(2),
-                                 np.zeros(2)))
-    assert graph.spin_until(lambda: hip.bad_stamps == 1, 5.0)
+    # A drain hands over only the newest state: under load the plant's next real state can
+    # supersede the forged one in the same drain, so send it until one is judged.
+    for _ in range(50):
+        plant._js_pub.publish(w.fill(plant.stamp_ns + 10**15, np.zeros(2), np.zeros(2),
+                                     np.zeros(2)))
+        if graph.spin_until(lambda: hip.bad_stamps >= 1, 0.1):
+            break
+    assert hip.bad_stamps >= 1
     assert "from this node's clock" in hip.last_error
     status = hip.diagnostics_status()
     assert status.level == b"\x01" and "stamp" in status.message
@@ -156,3 +161,42 @@ def test_an_exception_in_a_callback_is_caught_reported_and_recovered(graph, P) -
     assert plant.watchdog_trips[0] >= 1     # 20 periods unanswered > watchdog (10)
     assert graph.spin_until(lambda: not plant.safe[0], 5.0), "no recovery"
     assert graph.spin_until(lambda: hip.diagnostics_status().level == b"\x00", 5.0)
+
+
+@pytest.mark.parametrize("stall_s", [0.3, 0.8])
+def test_tracking_is_back_soon_after_the_whole_process_stalls(graph, P, stall_s) -> None:
+    """The executor stops (a GC pause, the VM, a debugger) for 0.3 s (stepped through) or
+    0.8 s (longer than state_gap_s: re-initialised, reference blended in): tracking is back
+    to its level before the stall within 1.5 s."""
+    import time as _time
+
+    from gpcleg_ros.core.gait import GaitReference
+    plant, ref, ctls = _graph(graph, P)
+    rec = graph.recorder({"/joint_states": JointState})
+    gait = GaitReference()
+
+    def rms_deg(t_from_ns: int, t_to_ns: int) -> np.ndarray:
+        rows = [(cv.time_to_ns(m.header.stamp), list(m.position))
+                for m in rec.data["/joint_states"]]
+        t = np.array([r[0] for r in rows if t_from_ns <= r[0] < t_to_ns])
+        q = np.array([r[1] for r in rows if t_from_ns <= r[0] < t_to_ns])
+        w = gait.sample((t - ref.origin_ns) * 1e-9)[0] if len(t) else np.zeros((0, 2))
+        return np.degrees(np.sqrt(np.mean((q - w) ** 2, axis=0)))
+
+    graph.spin_for(2.0)
+    before = rms_deg(plant.stamp_ns - int(1.5e9), plant.stamp_ns)
+    stall = graph.add(rclpy.create_node("staller", context=graph.ctx))
+    done = {"n": 0}
+
+    def block() -> None:
+        if done["n"] == 0:
+            done["n"] = 1
+            _time.sleep(stall_s)
+    timer = stall.create_timer(0.05, block)
+    assert graph.spin_until(lambda: done["n"] == 1, 2.0)
+    timer.cancel()
+    t_end = plant.stamp_ns
+    graph.spin_for(3.0)
+    after = rms_deg(t_end + int(1.5e9), t_end + int(3.0e9))
+    assert np.all(after < 2.0 * before + 1.0), (before, after, [c.reinits for c in
+                                                                 ctls.values()])

@@ -107,12 +107,13 @@ def test_graph_reproduces_the_core_loop(graph, P, SIM) -> None:
 
 
 def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bool = False,
-                  foreign: bool = False):
+                  foreign: bool = False, plant: dict | None = None):
     """One lockstep run in a fresh context; returns raw bytes per topic and the plant.
 
     ``with_garbage``: a garbage command answers every state on /hip/command, through the hip
     controller's own publisher (the writer the plant pinned: the garbage must be refused for
     what it is), or with ``foreign`` from another node's writer (refused as a foreign writer).
+    ``plant``: more plant parameters.
     """
     ctx = Context()
     rclpy.init(context=ctx)
@@ -120,7 +121,8 @@ def _run_recorded(P, SIM, ctx_graph_factory, duration_s: float, with_garbage: bo
     try:
         phi = [1.2178, 0.0672, 0.1081, 19.0903, 1.6481, 0.6, 0.25, 1.0, 0.75]
         plant, ctls = build(graph, P, SIM, "gpc", duration_s=duration_s,
-                         plant=dict(diagnostics_period_s=0.05), ctl=dict(feedforward_phi=phi))
+                            plant=dict(diagnostics_period_s=0.05, **(plant or {})),
+                            ctl=dict(feedforward_phi=phi))
         topics = {"/joint_states": JointState, "/motor_states": JointState,
                   "/hip/command": JointState, "/knee/command": JointState,
                   "/gait_reference": JointTrajectory, "/clock": Clock}
@@ -196,13 +198,16 @@ def test_garbage_commands_are_rejected_and_never_reach_the_plant(P, SIM, graph_c
 
 
 def test_commands_of_a_foreign_writer_are_refused_and_reported(P, SIM, graph_class) -> None:
-    """Garbage (and, among it, valid-looking commands) from another node's writer on
-    /hip/command: refused before decoding, counted per node, ERROR naming the node; the run is
-    bit-identical to a clean one."""
+    """Garbage from another node's writer on /hip/command, with the hip's writers limited to
+    gpc_hip as the shipped configs do: refused before decoding (even before the controller
+    is pinned), counted per node, ERROR naming the node; the run is bit-identical to a clean
+    one. (Without allowed names, the first valid writer is pinned: garbage from a stranger
+    before that is decoded and rejected for what it is.)"""
     Graph = graph_class
     clean, _, _, _ = _run_recorded(P, SIM, Graph, 0.5)
     dirty, plant, sent, diags = _run_recorded(P, SIM, Graph, 0.5, with_garbage=True,
-                                              foreign=True)
+                                              foreign=True,
+                                              plant=dict(hip_command_writers=["gpc_hip"]))
     assert len(sent) == 51
     assert plant.rejected == [0, 0]
     assert plant._pins[0].stats.refused == {"saboteur": len(sent)}

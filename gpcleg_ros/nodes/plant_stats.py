@@ -1,0 +1,122 @@
+"""leg_plant's run statistics: the duration histogram and the miss log's format.
+
+Bookkeeping with no rclpy, apart from the node so that leg_plant.py holds the node's
+behaviour (the node keeps the counters; the module docstring of leg_plant says what they
+measure); leg_plant re-exports every name here.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+#: Run statistics start this long after every expected joint first left the safe state.
+RUN_STATS_SETTLE_S = 1.0
+#: The miss log keeps at most this many rows (24 B each); later misses are only counted.
+MISS_LOG_MAX_ROWS = 1_000_000
+#: Header of the miss log CSV (``miss_log_path``).
+MISS_LOG_HEADER = (
+    "# leg_plant miss log: one row per missed step of the run-statistics window.\n"
+    "# from_s, to_s: CLOCK_MONOTONIC s. kind 0 = unanswered: the state published at from_s "
+    "had not got both commands at the tick to_s;\n"
+    "# kind 1 = lost tick: the timer tick due in (from_s, to_s] came a whole period late, its "
+    "period had no state to answer.\n"
+    "from_s,to_s,kind\n")
+
+
+class DurationHistogram:
+    """Durations in ``BIN_S`` bins up to ``max_s`` plus one bin beyond, and the exact max.
+
+    ``add`` costs one index computation and a list increment (no allocation), so it can run
+    every step for a whole run. ``add_beyond`` counts an event that took longer than anything
+    measured (e.g. a command that never came): it ranks above every bin.
+    """
+
+    BIN_S = 2e-6
+
+    def __init__(self, max_s: float = 0.05) -> None:
+        self.n_bins = int(round(max_s / self.BIN_S))
+        self.counts = array.array("q", bytes(8 * (self.n_bins + 1)))  # int64, zeroed
+        self.n = 0
+        self.beyond = 0
+        self.max_s = 0.0
+        self._scale = 1.0 / self.BIN_S
+        self._top = 0                     # highest bin used by add()
+
+    def add(self, x_s: float) -> None:
+        i = int(x_s * self._scale)
+        if i > self.n_bins:
+            i = self.n_bins
+        elif i < 0:
+            i = 0
+        self.counts[i] += 1
+        self.n += 1
+        if x_s > self.max_s:
+            self.max_s = x_s
+            if i > self._top:
+                self._top = i
+
+    def add_beyond(self) -> None:
+        self.counts[self.n_bins] += 1
+        self.n += 1
+        self.beyond += 1
+
+    def percentiles(self, *ps: float) -> list[float]:
+        """Nearest-rank percentiles, s: the upper edge of the bin holding each (inf beyond)."""
+        if self.n == 0:
+            return [0.0 for _ in ps]
+        counts = np.frombuffer(self.counts, dtype=np.int64)
+        top = self._top + 1
+        cum = np.cumsum(counts[:top])
+        below = int(cum[-1])              # events in bins 0 .. _top (the rest: beyond)
+        out = []
+        for p in ps:
+            rank = max(1, math.ceil(p / 100.0 * self.n))
+            i = int(np.searchsorted(cum, rank)) if rank <= below else self.n_bins
+            if i >= self.n_bins:
+                out.append(self.max_s if self.beyond == 0 else float("inf"))
+            else:
+                out.append(min((i + 1) * self.BIN_S, self.max_s))
+        return out
+
+
+def run_summary(steps: int, step_misses: int, overruns: int, latency: DurationHistogram,
+                period_error: DurationHistogram, lateness: DurationHistogram
+                ) -> dict[str, float]:
+    """The ``run_*`` values of /diagnostics from the run's counters and histograms, ms and
+    counts (leg_plant's module docstring)."""
+    lat, per, late = latency, period_error, lateness
+    lat50, lat99 = lat.percentiles(50, 99)
+    per50, per99 = per.percentiles(50, 99)
+    (late99,) = late.percentiles(99)
+    return {
+        "run_steps": steps, "run_step_misses": step_misses,
+        "run_miss_ratio": step_misses / steps if steps else 0.0,
+        "run_overruns": overruns,
+        "run_latency_p50_ms": lat50 * 1e3,
+        "run_latency_p99_ms": lat99 * 1e3,
+        "run_latency_max_ms": lat.max_s * 1e3,
+        "run_unanswered": lat.beyond,
+        "run_period_error_p50_ms": per50 * 1e3,
+        "run_period_error_p99_ms": per99 * 1e3,
+        "run_period_error_max_ms": per.max_s * 1e3,
+        "run_lateness_p99_ms": late99 * 1e3,
+        "run_lateness_max_ms": late.max_s * 1e3,
+    }
+
+
+def write_miss_log_csv(path: str, log: Sequence[float], dropped: int) -> int:
+    """Write a miss log (flat from_s, to_s, kind triples, CLOCK_MONOTONIC s) to ``path`` as
+    CSV: MISS_LOG_HEADER, a row a miss, then a note of the ``dropped`` misses not kept.
+    Returns the rows written; OSError when the file cannot be written."""
+    rows = len(log) // 3
+    with open(path, "w", encoding="ascii") as f:
+        f.write(MISS_LOG_HEADER)
+        for i in range(0, 3 * rows, 3):
+            f.write(f"{log[i]:.9f},{log[i + 1]:.9f},{int(log[i + 2])}\n")
+        if dropped:
+            f.write(f"# {dropped} later misses not kept\n")
+    return rows
