@@ -15,6 +15,9 @@ the plant's ``/diagnostics`` before and after and prints, per joint:
 - ``refused``: flood messages the plant refused as a foreign writer / messages sent (every
   one must be refused: none may be applied).
 
+Exit code 0 when every flood meets the target net of the machine (hip driven >= knee driven
+- 1 %, every message refused); 1 otherwise.
+
 Run (about 1 minute)::
 
     .venv/bin/python bench/bench_flood.py [--seconds 15] [--rates 5000,10000]
@@ -117,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         spin(2.0)
         print(f"{'flood':>10} {'window s':>8} {'hip driven':>11} {'knee driven':>12} "
               f"{'hip own':>8} {'refused / sent':>15} {'pinned':>8}")
+        verdicts: list[bool] = []
         for rate in [0.0] + rates:
             a = snapshot()
             sent = spin(opts.seconds, rate)
@@ -130,11 +134,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{rate:>8.0f}Hz {opts.seconds:>8.1f} {driven['hip']:>10.2%} "
                   f"{driven['knee']:>11.2%} {driven['knee'] - driven['hip']:>+8.2%} "
                   f"{refused:>7} / {sent:<6} {b['leg_plant: hip drive']['pinned_writer']:>8}")
+            if rate:
+                # The target, net of the machine: the flood costs the hip at most 1 % of its
+                # periods beyond what the unflooded knee loses, and none of it is applied.
+                ok = driven["knee"] - driven["hip"] <= 0.01 and refused == sent
+                verdicts.append(ok)
+                print(f"{'':>10} target (hip driven >= knee driven - 1 %, every flood message "
+                      f"refused): {'met' if ok else 'NOT met'}")
     finally:
         group.stop()
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return 0 if all(verdicts) else 1
 
 
 if __name__ == "__main__":

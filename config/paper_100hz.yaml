@@ -13,7 +13,8 @@
 # Lockstep (deterministic, as fast as the machine allows): add config/lockstep.yaml after
 # this file (a later --params-file overrides an earlier one).
 #
-# Every value here is also the node's built-in default; the file spells them out.
+# Every value here is also the node's built-in default (the file spells them out), but for
+# the writer pinning lists (state_writers, <joint>_command_writers), which default to any node.
 # YAML note: rcl refuses lists that mix ints and floats -- write 0.0, not 0.
 
 # The joint actuators, shared by leg_plant and the controllers: a "/**" section reaches every

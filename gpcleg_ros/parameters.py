@@ -372,6 +372,9 @@ class RuntimeUpdater:
             self._apply(new, frozenset(changed))
         except ValueError as exc:
             return self._refuse(str(exc))
+        except Exception as exc:  # noqa: BLE001 - a set must never end the node (MemoryError...)
+            return self._refuse(f"{', '.join(sorted(changed))}: the change failed with "
+                                f"{type(exc).__name__}: {exc}; nothing changed")
         self._values = new
         return SetParametersResult(successful=True)
 
@@ -493,30 +496,23 @@ def params_files_in_args(args: Sequence[str] | None) -> list[str]:
     return out
 
 
-class _RcutilsAllocator(ctypes.Structure):
-    _fields_ = [("allocate", ctypes.c_void_p), ("deallocate", ctypes.c_void_p),
-                ("reallocate", ctypes.c_void_p), ("zero_allocate", ctypes.c_void_p),
-                ("state", ctypes.c_void_p)]
+_RCL: Any = None
 
 
-_RCL: tuple[Any, Any] | None = None
-
-
-def _rcl_libs() -> tuple[Any, Any]:
-    """librcl and librcutils as rclpy loaded them (by soname, so the very same objects)."""
+def _rcl_lib() -> Any:
+    """librcl as rclpy loaded it, with the two calls used here bound (rcl_ctypes)."""
     global _RCL
     if _RCL is None:
         import rclpy.impl.implementation_singleton  # noqa: F401  (loads rcl first)
-        rcl = ctypes.CDLL("librcl.so")
-        ut = ctypes.CDLL("librcutils.so")
+
+        from gpcleg_ros.rcl_ctypes import Allocator, loaded_library
+        rcl = loaded_library("rcl")
         rcl.rcl_arguments_get_param_files_count.argtypes = [ctypes.c_void_p]
         rcl.rcl_arguments_get_param_files_count.restype = ctypes.c_int
         rcl.rcl_arguments_get_param_files.argtypes = [
-            ctypes.c_void_p, _RcutilsAllocator,
-            ctypes.POINTER(ctypes.POINTER(ctypes.c_void_p))]
+            ctypes.c_void_p, Allocator, ctypes.POINTER(ctypes.POINTER(ctypes.c_void_p))]
         rcl.rcl_arguments_get_param_files.restype = ctypes.c_int
-        ut.rcutils_get_default_allocator.restype = _RcutilsAllocator
-        _RCL = (rcl, ut)
+        _RCL = rcl
     return _RCL
 
 
@@ -530,7 +526,8 @@ def context_params_files(context: Any) -> list[str]:
     struct's first member (rcl/context.h), so the pointer is also the ``rcl_arguments_t *``.
     Raises OSError/AttributeError/RuntimeError when that is not possible (the caller then
     checks what it can without the files)."""
-    rcl, ut = _rcl_libs()
+    from gpcleg_ros.rcl_ctypes import default_allocator
+    rcl = _rcl_lib()
     handle = context.handle
     if handle is None:
         raise RuntimeError("context is not initialised")
@@ -539,7 +536,7 @@ def context_params_files(context: Any) -> list[str]:
         n = rcl.rcl_arguments_get_param_files_count(ptr)
         if n <= 0:
             return []
-        alloc = ut.rcutils_get_default_allocator()
+        alloc = default_allocator()
         files = ctypes.POINTER(ctypes.c_void_p)()
         if rcl.rcl_arguments_get_param_files(ptr, alloc, ctypes.byref(files)) != 0:
             raise RuntimeError("rcl_arguments_get_param_files failed")

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -418,6 +418,11 @@ class JointController(Protocol):
     def step(self, y_rad: float, w_rad: np.ndarray, u_ff: float = 0.0,
              limits: tuple[float, float] | None = None) -> ControlOutput: ...
 
+    def step_applied(self, y_rad: float, w_rad: np.ndarray, u_ff: float,
+                     u_applied: float) -> ControlOutput: ...
+
+    def take_over(self, old: Any) -> None: ...
+
 
 class GpcIController:
     """GPC + integral compensator for one joint. Allocation-free per step.
@@ -513,6 +518,22 @@ class GpcIController:
         """
         p = self.params
         u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
+        return self._step(y_rad, w_rad, u_ff, u_min, u_max, u_min, u_max)
+
+    def step_applied(self, y_rad: float, w_rad: np.ndarray, u_ff: float,
+                     u_applied: float) -> ControlOutput:
+        """One sample in which ``u_applied`` (N m, feedforward included) was applied whatever
+        this controller would have sent: a lost state, over which the plant held its last
+        command. The memory books the applied command (as the anti-windup books a saturated
+        one), the integrator integrates the error unless that pushes further from it, and the
+        state's hard bounds stay those of the controller's own range (not the single value)."""
+        p = self.params
+        return self._step(y_rad, w_rad, u_ff, u_applied, u_applied, p.u_min, p.u_max)
+
+    def _step(self, y_rad: float, w_rad: np.ndarray, u_ff: float, u_min: float, u_max: float,
+              b_lo: float, b_hi: float) -> ControlOutput:
+        """step() with the command limits (u_min, u_max) and the state bounds (b_lo, b_hi)."""
+        p = self.params
         kw = float(self._k @ w_rad[p.n1 : p.n2 + 1])
         w0 = float(w_rad[0])
         if not math.isfinite(y_rad + kw + w0 + u_ff):
@@ -547,17 +568,17 @@ class GpcIController:
         # loop without authority while the integral sits at the opposite limit). Neither binds
         # in normal operation. Written so that a NaN fails both tests and passes through;
         # conditional expressions cost a third of min/max calls.
-        width = u_max - u_min
+        width = b_hi - b_lo
         u_mem = u_fb
-        if u_mem < u_min - width:
-            u_mem = u_min - width
-        elif u_mem > u_max + width:
-            u_mem = u_max + width
+        if u_mem < b_lo - width:
+            u_mem = b_lo - width
+        elif u_mem > b_hi + width:
+            u_mem = b_hi + width
         u_i_mem = u_i_next
-        if u_i_mem < u_min:
-            u_i_mem = u_min
-        elif u_i_mem > u_max:
-            u_i_mem = u_max
+        if u_i_mem < b_lo:
+            u_i_mem = b_lo
+        elif u_i_mem > b_hi:
+            u_i_mem = b_hi
         du_applied = u_mem - self._u_gpc
         self._u_gpc = u_mem
         # duf(t) = du(t) - sum_i t_i duf(t-i): shift so duf[0] is the newest (t-1 next step).

@@ -116,6 +116,20 @@ class PidController:
         """
         p = self.params
         u_min, u_max = (p.u_min, p.u_max) if limits is None else limits
+        return self._step(y_rad, w_rad, u_ff, u_min, u_max, u_min, u_max)
+
+    def step_applied(self, y_rad: float, w_rad: np.ndarray, u_ff: float,
+                     u_applied: float) -> ControlOutput:
+        """One sample in which ``u_applied`` (N m, feedforward included) was applied whatever
+        this controller would have sent (see GpcIController.step_applied); the state's hard
+        bounds stay those of the controller's own range."""
+        p = self.params
+        return self._step(y_rad, w_rad, u_ff, u_applied, u_applied, p.u_min, p.u_max)
+
+    def _step(self, y_rad: float, w_rad: np.ndarray, u_ff: float, u_min: float, u_max: float,
+              b_lo: float, b_hi: float) -> ControlOutput:
+        """step() with the command limits (u_min, u_max) and the state bounds (b_lo, b_hi)."""
+        p = self.params
         w0 = float(w_rad[0])
         if not math.isfinite(y_rad + w0 + u_ff):
             raise ValueError(f"PID input not finite: y_rad = {y_rad!r}, reference w(t) = {w0!r}, "
@@ -126,12 +140,12 @@ class PidController:
         # Hard bound on the derivative part, as on the GPC's remembered command: the range
         # widened by its width on each side (never binds unless the output saturates anyway);
         # an absurd finite reference would otherwise leave an echo decaying only as pole^k.
-        width = u_max - u_min
+        width = b_hi - b_lo
         d = d_raw
-        if d < u_min - width:
-            d = u_min - width
-        elif d > u_max + width:
-            d = u_max + width
+        if d < b_lo - width:
+            d = b_lo - width
+        elif d > b_hi + width:
+            d = b_hi + width
         self._d = d
         self._e_prev = e
         u_fb = p.kp * e + d
@@ -148,10 +162,10 @@ class PidController:
         # Hard bound: an integral beyond the command range is wind-up whatever its cause
         # (a NaN fails both tests and reaches the finiteness test below).
         i = self._i
-        if i < u_min:
-            self._i = u_min
-        elif i > u_max:
-            self._i = u_max
+        if i < b_lo:
+            self._i = b_lo
+        elif i > b_hi:
+            self._i = b_hi
         # the values before their bounds: a clamped Inf is still a fault
         if not math.isfinite(i + d_raw + u):
             return self._recover(y_rad, u_ff, u_min, u_max, i, d_raw)

@@ -18,7 +18,7 @@ from gpcleg_ros.core.reference_check import (DEFAULT_MAX_POINT_SPACING_S, DEFAUL
                                              DEFAULT_POSITION_MARGIN_RAD, ReferenceLimits)
 from gpcleg_ros.nodes import common
 from gpcleg_ros.parameters import (Check, ParameterError, Spec, choice, float_list, floating,
-                                   string, string_list)
+                                   integer, string, string_list)
 
 
 @dataclass(frozen=True)
@@ -183,6 +183,9 @@ def input_safety_specs() -> list[Spec]:
              float_list(length=(0, 2), element=floating(gt=0.0, le=1.0e5)), unit="rad/s^2"),
         Spec("reference.max_point_spacing_s", DEFAULT_MAX_POINT_SPACING_S, "largest plausible "
              "spacing of two reference points", floating(gt=0.0, le=10.0), unit="s"),
+        Spec("reference.max_points", 10000, "most points one reference message may hold (a "
+             "bigger one would stall the executor while it is checked and interpolated; the "
+             "shipped publisher sends 26-53)", integer(ge=2, le=10**6), unit="points"),
         Spec("reference.max_span_s", DEFAULT_MAX_SPAN_S, "largest plausible time from the "
              "first to the last point of one reference message", floating(gt=0.0, le=600.0),
              unit="s"),
@@ -232,4 +235,4 @@ def _param_value(v: Any) -> Any:
 INPUT_PARAMETERS = frozenset({
     "stamp_tolerance_s", "state_gap_s", "reinit_blend_s", "reference.position_margin_rad",
     "reference.max_velocity_rad_s", "reference.max_acceleration_rad_s2",
-    "reference.max_point_spacing_s", "reference.max_span_s"})
+    "reference.max_point_spacing_s", "reference.max_span_s", "reference.max_points"})

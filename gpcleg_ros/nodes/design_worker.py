@@ -16,6 +16,7 @@ for the default 5 ms slices, longer than a 1 kHz period.
 from __future__ import annotations
 
 import sys
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -23,6 +24,29 @@ from typing import Any
 
 #: GIL hand-over interval while a design runs in the worker thread, s (default 0.005).
 DESIGN_SWITCH_INTERVAL_S = 2e-4
+
+# The switch interval is process-wide and several controllers (composed) may design at once:
+# lowered by the first running design, restored by the last.
+_LOCK = threading.Lock()
+_RUNNING = 0
+_SAVED = sys.getswitchinterval()
+
+
+def _design_started() -> None:
+    global _RUNNING, _SAVED
+    with _LOCK:
+        if _RUNNING == 0:
+            _SAVED = sys.getswitchinterval()
+            sys.setswitchinterval(DESIGN_SWITCH_INTERVAL_S)
+        _RUNNING += 1
+
+
+def _design_ended() -> None:
+    global _RUNNING
+    with _LOCK:
+        _RUNNING = max(0, _RUNNING - 1)
+        if _RUNNING == 0:
+            sys.setswitchinterval(_SAVED)
 
 
 @dataclass
@@ -41,7 +65,6 @@ class DesignWorker:
     def __init__(self) -> None:
         self._pool: ThreadPoolExecutor | None = None
         self.job: DesignJob | None = None
-        self._interval = sys.getswitchinterval()
 
     @property
     def busy(self) -> bool:
@@ -52,8 +75,7 @@ class DesignWorker:
         """Start ``build(values)`` in the worker thread."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
-        self._interval = sys.getswitchinterval()
-        sys.setswitchinterval(DESIGN_SWITCH_INTERVAL_S)
+        _design_started()
         self.job = DesignJob(self._pool.submit(build, values), values, previous, changed)
 
     def poll(self) -> DesignJob | None:
@@ -62,7 +84,7 @@ class DesignWorker:
         if job is None or not job.future.done():
             return None
         self.job = None
-        sys.setswitchinterval(self._interval)
+        _design_ended()
         return job
 
     def close(self) -> None:
@@ -70,5 +92,5 @@ class DesignWorker:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         if self.job is not None:
-            sys.setswitchinterval(self._interval)
+            _design_ended()
             self.job = None

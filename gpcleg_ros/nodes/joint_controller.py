@@ -179,6 +179,7 @@ class JointControllerNode(Node):
         self._alarm_text = ""
         self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
         self._gap_ns = int(values["state_gap_s"] * 1e9)
+        self._max_points = int(values["reference.max_points"])
         self._ref_limits = reference_limits(values, self.joint, self._motor)
         self._designer = DesignWorker()
         self._reverting = False
@@ -289,7 +290,7 @@ class JointControllerNode(Node):
         try:
             new = job.future.result()
             self._check_horizon(new.preview_samples)
-        except ValueError as exc:
+        except Exception as exc:  # noqa: BLE001 - ValueError, or MemoryError from the worker
             self._alarm(cv.WARN, f"run-time change refused after its design: {exc}; "
                         f"parameters {', '.join(sorted(job.changed))} set back")
             self._reverting = True
@@ -299,7 +300,11 @@ class JointControllerNode(Node):
             finally:
                 self._reverting = False
             return
-        self._swap_in(new, job.values, job.changed)
+        # Input rules set while the design ran stay as they are now: only the job's own
+        # changes are taken from its values.
+        values = self._updater.values
+        values.update({k: job.values[k] for k in job.changed})
+        self._swap_in(new, values, job.changed)
 
     def slow_design(self, values: dict[str, Any]) -> bool:
         """True when building from ``values`` takes long enough to go off the control path
@@ -314,6 +319,7 @@ class JointControllerNode(Node):
         self._ref_limits = limits
         self._stamp_tol_ns = int(values["stamp_tolerance_s"] * 1e9)
         self._gap_ns = int(values["state_gap_s"] * 1e9)
+        self._max_points = int(values["reference.max_points"])
         self._state_pin.release_after_s = values["state_gap_s"]
         self._blend_ns = int(values["reinit_blend_s"] * 1e9)
 
@@ -400,9 +406,13 @@ class JointControllerNode(Node):
             # finite (core.reference_check).
             check_reference((seg.times_ns - seg.times_ns[0]).astype(np.float64) * 1e-9,
                             seg.positions, seg.velocities, self._ref_limits)
-            now = self.get_clock().now().nanoseconds
+            if len(seg.times_ns) > self._max_points:
+                raise ReferenceImplausible(
+                    f"{len(seg.times_ns)} points, more than reference.max_points = "
+                    f"{self._max_points}")
+            now = self._judging_time_ns()
             tol = self._stamp_tol_ns
-            if seg.end_ns < now - tol or seg.start_ns > now + tol:
+            if now is not None and (seg.end_ns < now - tol or seg.start_ns > now + tol):
                 raise ReferenceImplausible(
                     f"its points span [{seg.start_ns * 1e-9:.3f}, {seg.end_ns * 1e-9:.3f}] s, "
                     f"not within {tol * 1e-9:g} s of this node's clock ({now * 1e-9:.3f} s)")
@@ -535,6 +545,15 @@ class JointControllerNode(Node):
             (self.get_logger().error if level == cv.ERROR else self.get_logger().warning)(text)
             self._diag_due = True
 
+    def _judging_time_ns(self) -> int | None:
+        """The time stamps are judged against, ns: realtime, this node's clock; lockstep, the
+        last state answered (None before it): /clock comes only every clock_every_n_steps
+        and may arrive after the state it precedes, and a run must not depend on which
+        message came first."""
+        if self.lockstep:
+            return self._last_stamp_ns
+        return self.get_clock().now().nanoseconds
+
     def _reinit(self, reason: str) -> None:
         """Forget the loop's past: the next state re-initialises the controller from the
         measured angle (as at start-up)."""
@@ -557,8 +576,8 @@ class JointControllerNode(Node):
             self._alarm(cv.WARN, self.last_error, log=self.bad_states == 1)
             return False
         stamp = s.stamp_ns
-        now = self.get_clock().now().nanoseconds
-        if abs(stamp - now) > self._stamp_tol_ns:
+        now = self._judging_time_ns()
+        if now is not None and abs(stamp - now) > self._stamp_tol_ns:
             # Refused before it can touch the loop: a state stamped far ahead would otherwise
             # make every later real state look old.
             self.bad_stamps += 1
@@ -573,7 +592,11 @@ class JointControllerNode(Node):
             self._state_gid = gid
             self._reinit("another /joint_states writer (a restarted plant?)")
             last = None
-        elif last is not None and abs(stamp - last) > self._gap_ns:
+        elif last is not None and (stamp - last > self._gap_ns or
+                                   last - stamp > 2 * self._ts_ns):
+            # Forward: a gap. Backward by more than a re-send: the last state was stamped
+            # ahead of the stream (within the tolerance) or the plant's time restarted;
+            # ignoring every state older than it would stop control until time caught up.
             self._reinit(f"gap of {(stamp - last) * 1e-9:+.3f} s in the state stream "
                          f"(state_gap_s = {self._gap_ns * 1e-9:g})")
             last = None
@@ -697,7 +720,7 @@ class JointControllerNode(Node):
             if self._blend is not None:
                 w = self._blended(w, t)
             u_ff = self.feedforward(w) if self._segments else 0.0
-            self.controller.step(y0 + (y - y0) * i / m, w[:, j], u_ff, (hold, hold))
+            self.controller.step_applied(y0 + (y - y0) * i / m, w[:, j], u_ff, hold)
         self.caught_up += m - 1
 
     def _blended(self, w: np.ndarray, stamp: int) -> np.ndarray:

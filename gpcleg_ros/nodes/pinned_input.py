@@ -42,6 +42,10 @@ from dataclasses import dataclass, field
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
+from gpcleg_ros.rcl_ctypes import Allocator, Uint8Array, default_allocator, loaded_library
+
+#: After a doorbell found the reader empty, it is drained again this much later, s.
+REDRAIN_S = 2e-4
 #: Depth of the pinned reader's queue: at 10 kHz from a flooding writer, 0.1 s of it.
 READER_DEPTH = 1000
 #: rcl_ret_t of an empty take (rcl/types.h: RCL_RET_SUBSCRIPTION_TAKE_FAILED).
@@ -58,17 +62,6 @@ UNKNOWN_NODE_NAME = "_NODE_NAME_UNKNOWN_"
 UNKNOWN_WRITER = "<unknown writer>"
 
 
-class _Allocator(ctypes.Structure):
-    _fields_ = [("allocate", ctypes.c_void_p), ("deallocate", ctypes.c_void_p),
-                ("reallocate", ctypes.c_void_p), ("zero_allocate", ctypes.c_void_p),
-                ("state", ctypes.c_void_p)]
-
-
-class _Uint8Array(ctypes.Structure):    # rcutils_uint8_array_t = rcl_serialized_message_t
-    _fields_ = [("buffer", ctypes.POINTER(ctypes.c_uint8)), ("buffer_length", ctypes.c_size_t),
-                ("buffer_capacity", ctypes.c_size_t), ("allocator", _Allocator)]
-
-
 class _Gid(ctypes.Structure):           # rmw_gid_t
     _fields_ = [("implementation_identifier", ctypes.c_char_p),
                 ("data", ctypes.c_uint8 * _GID_SIZE)]
@@ -81,37 +74,28 @@ class _MessageInfo(ctypes.Structure):   # rmw_message_info_t (Jazzy)
                 ("publisher_gid", _Gid), ("from_intra_process", ctypes.c_bool)]
 
 
-def _loaded_library(stem: str) -> ctypes.CDLL:
-    """The copy of ``lib<stem>.so`` that rclpy already loaded (not another one on the path)."""
-    with open("/proc/self/maps") as f:
-        for line in f:
-            path = line.rsplit(None, 1)[-1]
-            if path.endswith(f"/lib{stem}.so") or f"/lib{stem}.so." in path:
-                return ctypes.CDLL(path)
-    return ctypes.CDLL(f"lib{stem}.so")
-
-
 class _Rcl:
     """The three rcl/rcutils functions used here, bound once per process."""
 
     _instance: _Rcl | None = None
 
     def __init__(self) -> None:
-        rcl = _loaded_library("rcl")
-        rcutils = _loaded_library("rcutils")
-        self.take = rcl.rcl_take_serialized_message
-        self.take.argtypes = [ctypes.c_void_p, ctypes.POINTER(_Uint8Array),
+        rcl = loaded_library("rcl")
+        rcutils = loaded_library("rcutils")
+        # PyDLL: the take keeps the GIL (it never blocks nor calls back into Python); a CDLL
+        # call would release and re-acquire it per message, and a busy thread (the design
+        # worker) could then hold the control path for a switch interval each time.
+        self.take = ctypes.PyDLL(rcl._name).rcl_take_serialized_message
+        self.take.argtypes = [ctypes.c_void_p, ctypes.POINTER(Uint8Array),
                               ctypes.POINTER(_MessageInfo), ctypes.c_void_p]
         self.take.restype = ctypes.c_int32
-        alloc = rcutils.rcutils_get_default_allocator
-        alloc.restype = _Allocator
-        self.allocator = alloc()
+        self.allocator = default_allocator()
         self.init = rcutils.rcutils_uint8_array_init
-        self.init.argtypes = [ctypes.POINTER(_Uint8Array), ctypes.c_size_t,
-                              ctypes.POINTER(_Allocator)]
+        self.init.argtypes = [ctypes.POINTER(Uint8Array), ctypes.c_size_t,
+                              ctypes.POINTER(Allocator)]
         self.init.restype = ctypes.c_int32
         self.fini = rcutils.rcutils_uint8_array_fini
-        self.fini.argtypes = [ctypes.POINTER(_Uint8Array)]
+        self.fini.argtypes = [ctypes.POINTER(Uint8Array)]
         self.fini.restype = ctypes.c_int32
 
     @classmethod
@@ -180,7 +164,7 @@ class PinnedInput:
         self.pinned_node = ""
         self.release_after_s = release_after_s
         self.newest_only = newest_only
-        self._pinned_wall = 0.0
+        self._pinned_rx_ns = 0          # receive time of the pinned writer's last message, ns
         self._names: dict[bytes, str] = {}
         self._alive: set[bytes] = set()
         self._graph_at = -1.0
@@ -192,7 +176,7 @@ class PinnedInput:
             self._reader = _rclpy.Subscription(node.handle, msg_type, topic,
                                                reader_qos.get_c_qos_profile())
         self._ptr = ctypes.c_void_p(self._reader.pointer)
-        self._buf = _Uint8Array()
+        self._buf = Uint8Array()
         if self._rcl.init(ctypes.byref(self._buf), 1024, ctypes.byref(self._rcl.allocator)):
             raise RuntimeError("rcutils_uint8_array_init failed")
         self._info = _MessageInfo()
@@ -201,6 +185,11 @@ class PinnedInput:
                                   durability=qos.durability)
         ring = self._ring if wrap is None else wrap(self._topic, self._ring)
         self.doorbell = node.create_subscription(msg_type, topic, ring, doorbell_qos, raw=True)
+        from rclpy.clock import Clock, ClockType
+        redrain = self._on_redrain if wrap is None else wrap(self._topic, self._on_redrain)
+        self._redrain = node.create_timer(REDRAIN_S, redrain,
+                                          clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._redrain.cancel()
 
     # ---- writers ---------------------------------------------------------------------------
     def _refresh_names(self) -> None:
@@ -245,7 +234,15 @@ class PinnedInput:
     # ---- taking ----------------------------------------------------------------------------
     def _ring(self, _data: bytes) -> None:
         if self.drain() == 0:
+            # Nothing there yet (the doorbell's copy came first) or already taken by an
+            # earlier drain: look again shortly, so a sample never waits for the next one.
             self.stats.empty_rings += 1
+            if self._redrain is not None and self._redrain.is_canceled():
+                self._redrain.reset()
+
+    def _on_redrain(self) -> None:
+        self._redrain.cancel()
+        self.drain()
 
     def drain(self) -> int:
         """Take every waiting message; return how many were taken."""
@@ -253,7 +250,7 @@ class PinnedInput:
             return 0
         rcl, buf, info = self._rcl, self._buf, self._info
         n = 0
-        newest: tuple[bytes, str, bytes] | None = None
+        newest: tuple[bytes, str, bytes, int] | None = None
         while True:
             ret = rcl.take(self._ptr, ctypes.byref(buf), ctypes.byref(info), None)
             if ret != _RCL_RET_OK:
@@ -265,14 +262,15 @@ class PinnedInput:
                 return n
             n += 1
             gid = bytes(info.publisher_gid.data)
+            rx_ns = info.received_timestamp
             pinned = self.pinned_gid
             if pinned is not None:
                 if gid != pinned:
-                    if self._foreign(gid):
+                    if self._foreign(gid, rx_ns):
                         continue
                     pinned = None
                 else:
-                    self._pinned_wall = time.monotonic()
+                    self._pinned_rx_ns = rx_ns
             data = ctypes.string_at(buf.buffer, buf.buffer_length)
             name = self.pinned_node if gid == pinned else self.writer_name(gid)
             if pinned is None and self.allowed and name not in self.allowed:
@@ -286,24 +284,27 @@ class PinnedInput:
             if self.newest_only:
                 if newest is not None:
                     self.stats.superseded += 1
-                newest = (data, name, gid)
+                newest = (data, name, gid, rx_ns)
                 continue
-            self._deliver(data, name, gid)
+            self._deliver(data, name, gid, rx_ns)
 
-    def _deliver(self, data: bytes, name: str, gid: bytes) -> None:
+    def _deliver(self, data: bytes, name: str, gid: bytes, rx_ns: int) -> None:
         if self._handler(data, name, gid) and self.pinned_gid is None:
             self.pinned_gid = gid
             self.pinned_node = name
-            self._pinned_wall = time.monotonic()
+            self._pinned_rx_ns = rx_ns
             self.stats.pins += 1
 
-    def _foreign(self, gid: bytes) -> bool:
-        """A message from another writer than the pinned one: True when refused. Not refused
-        when the pinned writer has left the graph: the pin is released and this writer may
-        take it."""
+    def _foreign(self, gid: bytes, rx_ns: int) -> bool:
+        """A message from another writer than the pinned one, received at ``rx_ns`` (rmw's
+        receive time): True when refused. Not refused when the pinned writer had been silent
+        for release_after_s when it arrived, or has left the graph: the pin is released and
+        this writer may take it. Silence is judged on receive times, not on when the owner
+        takes the messages: after a stall of the owner's own executor, the pinned writer's
+        messages queued behind this one still count."""
         name = self.writer_name(gid)
         after = self.release_after_s
-        if (after is not None and time.monotonic() - self._pinned_wall > after) or \
+        if (after is not None and rx_ns - self._pinned_rx_ns > after * 1e9) or \
                 (self._graph_due() and not self.pinned_alive()):
             self.release()
             return False

@@ -270,10 +270,11 @@ class Summary:
 
     def recovered(self, factor: float = 2.0, margin_deg: float = 1.0,
                   exempt: Iterable[str] = ()) -> dict[str, bool]:
-        """Per joint: RMS error after < factor x RMS before + margin (a joint in ``exempt``
-        or in the safe state after the window counts as recovered: it was made safe)."""
+        """Per joint: RMS error after < factor x RMS before + margin. Only a joint in
+        ``exempt`` (made safe on purpose, e.g. foreign_writer_action: safe) counts as
+        recovered whatever its error: a joint found braked by its watchdog did not recover."""
         out = {}
-        ex = set(exempt) | set(self.safe_after)
+        ex = set(exempt)
         for j, name in enumerate(JOINTS):
             if name in ex:
                 out[name] = True

@@ -264,3 +264,33 @@ def test_take_over_refuses_another_type_or_sample_time() -> None:
         gpc.take_over(GpcIController(PAPER_GPC["hip"][0], replace(PAPER_GPC["hip"][1], sample_time_s=0.001)))
     with pytest.raises(ValueError, match="sample_time_s"):
         pid.take_over(PidController(replace(PAPER_PID["hip"], sample_time_s=0.001)))
+
+
+@pytest.mark.parametrize("kind", ["gpc", "pid"])
+def test_step_applied_books_the_held_command_without_dragging_the_state(kind: str) -> None:
+    """A lost state, over which the plant held u_applied: the controller's memory books that
+    command (feedback + integral + feedforward = u_applied), the integrator is not pulled to
+    the single value (it integrates the error as in step), and a normal step afterwards
+    continues smoothly (no 2 x hold jump, the review's finding against limits=(hold, hold))."""
+    import dataclasses
+
+    from gpcleg_ros.core.gpc import PAPER_GPC, GpcIController
+    from gpcleg_ros.core.pid import PAPER_PID, PidController
+    if kind == "gpc":
+        model, p = PAPER_GPC["hip"]
+        ctl = GpcIController(model, dataclasses.replace(p, u_min=-74.16, u_max=74.16))
+        w = np.full(p.n2 + 1, 0.1)
+    else:
+        ctl = PidController(dataclasses.replace(PAPER_PID["hip"], u_min=-74.16, u_max=74.16))
+        w = np.array([0.1])
+    ctl.reset(0.0)
+    for _ in range(50):
+        u_prev = ctl.step(0.05, w).u
+    i_before = ctl.integral
+    hold = u_prev
+    out = ctl.step_applied(0.05, w, 0.0, hold)
+    assert out.u == hold
+    # the integral kept integrating (error 0.05 rad), not clamped to hold
+    assert abs(ctl.integral - i_before) < 1.0 and ctl.integral != hold
+    nxt = ctl.step(0.05, w).u
+    assert abs(nxt - hold) < 0.5 * abs(hold) + 1.0, (hold, nxt)

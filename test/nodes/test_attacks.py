@@ -325,7 +325,7 @@ def test_runtime_retune_is_bumpless(drill) -> None:
 # ---- 12: the plant restarts --------------------------------------------------------------------
 def test_plant_restart_reinitialises_the_controllers(drill) -> None:
     t0 = drill.start()
-    drill.graph.remove(drill.plant)       # as a SIGKILL: no goodbye
+    drill.graph.remove(drill.plant)       # gone (a clean destroy; the drill SIGKILLs it)
     drill.spin_for(0.5)
     t_restart = time.monotonic()
     drill.plant = drill.graph.add(drill.make_plant())
