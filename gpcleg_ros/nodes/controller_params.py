@@ -153,10 +153,18 @@ def controller_common_specs(joint: str, motor: MotorParams | None = None) -> lis
     ] + motor_specs(joint) + input_safety_specs() + common.common_specs()
 
 
+#: writer_pinning: auto = on in realtime, off in lockstep.
+WRITER_PINNING = ("auto", "on", "off")
+
+
 def input_safety_specs() -> list[Spec]:
     """What a controller believes of its inputs: the state's writer and stamps, the gap that
     re-initialises it, and the plausibility bounds of a reference (core.reference_check)."""
     return [
+        Spec("writer_pinning", "auto", "pin this input to one writer (nodes/pinned_input.py): "
+             "on, off, or auto = on in realtime, off in lockstep (a lockstep study runs "
+             "isolated, and pinning costs it ~half its speed: a second reader and a doorbell "
+             "callback per message)", choice(WRITER_PINNING), read_only=True),
         Spec("state_writers", [""], "node names allowed to publish the states this controller "
              "answers; the first of them whose valid state arrives is pinned, every other "
              "writer is refused and reported (ERROR naming its node); [] or [''] = any (the "

@@ -74,7 +74,7 @@ from gpcleg_ros.nodes.controller_params import (  # noqa: F401
     joint_spec, motor_from, motor_specs, reference_limits, resolve_joint)
 from gpcleg_ros.nodes.design_worker import DesignWorker
 from gpcleg_ros.nodes.guard import CallbackGuard
-from gpcleg_ros.nodes.pinned_input import PinnedInput
+from gpcleg_ros.nodes.pinned_input import PinnedInput, pinning_on
 from gpcleg_ros.parameters import ParameterError, RuntimeUpdater, Spec, declare
 
 
@@ -211,7 +211,8 @@ class JointControllerNode(Node):
             self, JointState, self.common.state_topic, common.STATE_SUB_QOS,
             self._on_pinned_state, allowed=tuple(v for v in values["state_writers"] if v),
             on_foreign=self._on_foreign_state, wrap=wrap,
-            release_after_s=values["state_gap_s"], newest_only=True)
+            release_after_s=values["state_gap_s"], newest_only=True,
+            enabled=pinning_on(values["writer_pinning"], self.lockstep))
         self._state_sub = self._state_pin.doorbell
         self._state_gid: bytes | None = None
         self._diag_due = False

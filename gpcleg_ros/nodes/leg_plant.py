@@ -91,7 +91,7 @@ from gpcleg_ros.nodes.guard import CallbackGuard
 from gpcleg_ros.nodes.leg_plant_params import (  # noqa: F401
     COMMAND_RANGE_MARGIN, FOREIGN_WRITER_ACTIONS, MAX_RECOVERY_S, MAX_WATCHDOG_S, TIMING_MODES,
     LegPlantConfig, _build_physics, _writers, command_limits, leg_plant_specs)
-from gpcleg_ros.nodes.pinned_input import PinnedInput
+from gpcleg_ros.nodes.pinned_input import PinnedInput, pinning_on
 from gpcleg_ros.nodes.plant_stats import (  # noqa: F401
     MISS_LOG_HEADER, MISS_LOG_MAX_ROWS, RUN_STATS_SETTLE_S, DurationHistogram, run_summary,
     write_miss_log_csv)
@@ -242,7 +242,8 @@ class LegPlantNode(Node):
                 (lambda data, _name, _gid, j=j: self._on_command(j, data)),
                 allowed=allowed[JOINTS[j]],
                 on_foreign=(lambda name, count, j=j: self._on_foreign(j, name, count)),
-                wrap=wrap, release_after_s=self._watchdog_s())
+                wrap=wrap, release_after_s=self._watchdog_s(),
+                enabled=pinning_on(values["writer_pinning"], self.lockstep))
         self._cmd_subs = [self._pins[j].doorbell for j in self.expected]
         self._diag_due_k = -1             # realtime: a report is due (step it fell due at)
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,

@@ -26,6 +26,8 @@ TIMING_MODES = ("realtime", "lockstep")
 #: What a command from another writer than the pinned one does to its joint (writer pinning,
 #: nodes/pinned_input.py): refused and reported only, or also the joint to its safe state.
 FOREIGN_WRITER_ACTIONS = ("refuse", "safe")
+#: writer_pinning: auto = on in realtime, off in lockstep.
+WRITER_PINNING = ("auto", "on", "off")
 #: Commands beyond this multiple of the drive's range (peak torque or voltage limit) are
 #: treated as faults and rejected; up to it they are accepted and the drive saturates them.
 COMMAND_RANGE_MARGIN = 1.5
@@ -168,6 +170,10 @@ def leg_plant_specs() -> list[Spec]:
              string_list(nonempty=False, unique=False), read_only=True)
         for joint in JOINTS
     ] + [
+        Spec("writer_pinning", "auto", "pin this input to one writer (nodes/pinned_input.py): "
+             "on, off, or auto = on in realtime, off in lockstep (a lockstep study runs "
+             "isolated, and pinning costs it ~half its speed: a second reader and a doorbell "
+             "callback per message)", choice(WRITER_PINNING), read_only=True),
         Spec("foreign_writer_action", "refuse", "a command from another writer than the "
              "pinned one: refuse (refused, counted, reported) or safe (also the joint to its "
              "safe state while the foreign writer publishes, recovering as after a watchdog "

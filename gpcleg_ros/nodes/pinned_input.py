@@ -105,6 +105,11 @@ class _Rcl:
         return cls._instance
 
 
+def pinning_on(setting: str, lockstep: bool) -> bool:
+    """The ``writer_pinning`` parameter (auto, on, off) for a node in this timing mode."""
+    return setting == "on" or (setting == "auto" and not lockstep)
+
+
 @dataclass
 class WriterStats:
     """What one input saw of writers other than the pinned one."""
@@ -151,9 +156,24 @@ class PinnedInput:
                  on_foreign: Callable[[str, int], None] | None = None,
                  wrap: Callable[[str, Callable[[bytes], None]], Callable[[bytes], None]]
                  | None = None, release_after_s: float | None = None,
-                 newest_only: bool = False) -> None:
+                 newest_only: bool = False, enabled: bool = True) -> None:
         from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
         from rclpy.type_support import check_is_valid_msg_type
+        self.enabled = enabled
+        self._closed = not enabled
+        if not enabled:
+            # Not pinned: one plain subscription with the owner's QoS hands every message over
+            # (writer name and GID unknown: empty), as before pinning existed.
+            self.allowed = ()
+            self.stats = WriterStats()
+            self.pinned_gid = None
+            self.pinned_node = ""
+            self.release_after_s = release_after_s
+            self._redrain = None
+            cb = (lambda data: handler(data, "", b""))
+            cb = cb if wrap is None else wrap(node.resolve_topic_name(topic), cb)
+            self.doorbell = node.create_subscription(msg_type, topic, cb, qos, raw=True)
+            return
         self._node = node
         self._topic = node.resolve_topic_name(topic)
         self._handler = handler
@@ -180,7 +200,9 @@ class PinnedInput:
         if self._rcl.init(ctypes.byref(self._buf), 1024, ctypes.byref(self._rcl.allocator)):
             raise RuntimeError("rcutils_uint8_array_init failed")
         self._info = _MessageInfo()
-        self._closed = False
+        # byref objects made once: drain() runs per message on the control path
+        self._buf_ref = ctypes.byref(self._buf)
+        self._info_ref = ctypes.byref(self._info)
         doorbell_qos = QoSProfile(history=qos.history, depth=1, reliability=qos.reliability,
                                   durability=qos.durability)
         ring = self._ring if wrap is None else wrap(self._topic, self._ring)
@@ -248,11 +270,12 @@ class PinnedInput:
         """Take every waiting message; return how many were taken."""
         if self._closed:
             return 0
-        rcl, buf, info = self._rcl, self._buf, self._info
+        take, ptr, buf_ref, info_ref = self._rcl.take, self._ptr, self._buf_ref, self._info_ref
+        buf, info = self._buf, self._info
         n = 0
         newest: tuple[bytes, str, bytes, int] | None = None
         while True:
-            ret = rcl.take(self._ptr, ctypes.byref(buf), ctypes.byref(info), None)
+            ret = take(ptr, buf_ref, info_ref, None)
             if ret != _RCL_RET_OK:
                 if ret != _RCL_RET_TAKE_FAILED:
                     raise RuntimeError(f"rcl_take_serialized_message on {self._topic} "
@@ -325,7 +348,7 @@ class PinnedInput:
 
     def close(self) -> None:
         """Release the rcl reader and the buffer (before the node is destroyed)."""
-        if self._closed:
+        if self._closed or not self.enabled:
             return
         self._closed = True
         self._rcl.fini(ctypes.byref(self._buf))

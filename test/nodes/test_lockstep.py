@@ -207,7 +207,8 @@ def test_commands_of_a_foreign_writer_are_refused_and_reported(P, SIM, graph_cla
     clean, _, _, _ = _run_recorded(P, SIM, Graph, 0.5)
     dirty, plant, sent, diags = _run_recorded(P, SIM, Graph, 0.5, with_garbage=True,
                                               foreign=True,
-                                              plant=dict(hip_command_writers=["gpc_hip"]))
+                                              plant=dict(hip_command_writers=["gpc_hip"],
+                                                         writer_pinning="on"))
     assert len(sent) == 51
     assert plant.rejected == [0, 0]
     assert plant._pins[0].stats.refused == {"saboteur": len(sent)}
