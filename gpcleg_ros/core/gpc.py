@@ -424,6 +424,17 @@ class JointController(Protocol):
     def take_over(self, old: Any) -> None: ...
 
 
+def check_take_over(new: Any, old: Any) -> None:
+    """``new.take_over(old)`` is possible: the same controller type and sample time (the
+    signal memory is per sample); TypeError / ValueError naming what differs."""
+    if type(old) is not type(new):
+        raise TypeError(f"take_over: old is a {type(old).__name__}, expected "
+                        f"{type(new).__name__} (use reset(y, u) across controller types)")
+    if old.sample_time_s != new.sample_time_s:
+        raise ValueError(f"take_over: old sample_time_s = {old.sample_time_s!r} differs from "
+                         f"{new.sample_time_s!r}: the signal memory is per sample")
+
+
 class GpcIController:
     """GPC + integral compensator for one joint. Allocation-free per step.
 
@@ -481,12 +492,7 @@ class GpcIController:
         The integrator and the remembered command are then bounded as in :meth:`step`.
         Raises TypeError for another controller type, ValueError for another sample time.
         """
-        if not isinstance(old, GpcIController):
-            raise TypeError(f"take_over: old is a {type(old).__name__}, expected GpcIController "
-                            "(use reset(y, u) across controller types)")
-        if old.sample_time_s != self.sample_time_s:
-            raise ValueError(f"take_over: old sample_time_s = {old.sample_time_s!r} differs from "
-                             f"{self.sample_time_s!r}: the signal memory is per sample")
+        check_take_over(self, old)
         same_t = old._t.shape == self._t.shape and bool(np.all(old._t == self._t))
         if same_t and old._yf.shape == self._yf.shape and old._duf.shape == self._duf.shape:
             self._yf[:] = old._yf

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpcleg_ros.core.gpc import ControlOutput, SisoModel, discretize_zoh
+from gpcleg_ros.core.gpc import ControlOutput, SisoModel, check_take_over, discretize_zoh
 
 
 @dataclass(frozen=True)
@@ -86,12 +86,7 @@ class PidController:
         limits. Raises TypeError for another controller type, ValueError for another sample
         time.
         """
-        if not isinstance(old, PidController):
-            raise TypeError(f"take_over: old is a {type(old).__name__}, expected PidController "
-                            "(use reset(y, u) across controller types)")
-        if old.sample_time_s != self.sample_time_s:
-            raise ValueError(f"take_over: old sample_time_s = {old.sample_time_s!r} differs from "
-                             f"{self.sample_time_s!r}: the signal memory is per sample")
+        check_take_over(self, old)
         p, po = self.params, old.params
         self._e_prev = old._e_prev
         self._u_last = old._u_last
