@@ -262,7 +262,8 @@ class IdentifierNode(Node):
                 self.get_logger().error(f"push_to {name!r}: its parameter services do not answer")
                 continue
             fut = client.set_parameters_atomically(params)
-            fut.add_done_callback(lambda f, n=name: self._pushed(n, f))
+            fut.add_done_callback(self.guard.wrap(f"push to {name}",
+                                                  lambda f, n=name: self._pushed(n, f)))
             pending.append(fut)
         if not pending:
             self._complete(True)

@@ -330,13 +330,24 @@ class JointControllerNode(Node):
         stale)."""
         if not self._segments or self._last_stamp_ns is None:
             return
-        ahead_ns = self._segments[-1].end_ns - self._last_stamp_ns
+        segs = self._segments
+        ahead_ns = segs[-1].end_ns - self._last_stamp_ns
+        if len(segs) >= 2:
+            # The coverage ahead saws down by one publish interval between two messages; the
+            # horizon must fit at its low point, or every cycle would end on a held reference.
+            # A message reaches one spacing back from the time it was sent: the next one comes
+            # an interval later, when this one covers its end minus that much.
+            s = segs[-1].seg
+            interval = max(0, segs[-1].start_ns - segs[-2].start_ns)
+            back = int(s.times_ns[1] - s.times_ns[0])
+            ahead_ns = min(ahead_ns, segs[-1].end_ns - (segs[-1].start_ns + back + interval))
         need_ns = preview * self._ts_ns
         if need_ns > ahead_ns:
             name = "n2" if self.kind == "gpc" else "preview"
             raise ParameterError(name, preview,
                                  f"the horizon {need_ns * 1e-9:g} s (N2 Ts) is longer than the "
-                                 f"reference covers ahead of now ({ahead_ns * 1e-9:g} s): "
+                                 f"reference covers ahead of now at its least ({ahead_ns * 1e-9:g} "
+                                 "s): "
                                  "raise gait_reference horizon_s first")
 
     def on_controller_replaced(self, values: dict[str, Any]) -> None:
