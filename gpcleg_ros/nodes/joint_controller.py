@@ -97,9 +97,9 @@ class _Segment:
 TABLE_CHUNK = 50
 #: A refused input or a re-initialisation stays on /diagnostics this long, s (wall clock).
 ALARM_HOLD_S = 2.0
-#: A gap of up to this many lost states is stepped through (_catch_up); a longer one is not
-#: (at 1 kHz 100 steps cost ~1 ms; state_gap_s re-initialises beyond it anyway).
-CATCH_UP_MAX_PERIODS = 100
+#: Of a gap of lost states, at most this many (the last ones) are stepped through (_catch_up):
+#: more than the histories of a second-order model with a T filter of order 3 hold.
+CATCH_UP_MAX_PERIODS = 6
 
 
 class JointControllerNode(Node):
@@ -564,7 +564,9 @@ class JointControllerNode(Node):
         message came first."""
         if self.lockstep:
             return self._last_stamp_ns
-        return self.get_clock().now().nanoseconds
+        # ROS time without use_sim_time is the system clock; time.time_ns is that, without
+        # building an rclpy Time per state.
+        return time.time_ns()
 
     def _reinit(self, reason: str) -> None:
         """Forget the loop's past: the next state re-initialises the controller from the
@@ -721,10 +723,13 @@ class JointControllerNode(Node):
         the command to its limit (measured: 2.6 -> 74 -> -24 N m after one lost state)."""
         gap, ts = stamp - last, self._ts_ns
         m = gap // ts
-        if gap % ts or m - 1 > CATCH_UP_MAX_PERIODS:
+        if gap % ts:
             return
         j, y0, hold = self.joint_index, self._last_y, self._last_torque
-        for i in range(1, m):
+        # Only the last few: the filtered histories need that many to be consistent again,
+        # and each step costs ~50-100 us in the running graph; stepping through a 40 ms stall
+        # at 1 kHz in full held the answer back by milliseconds and made misses of its own.
+        for i in range(max(1, m - CATCH_UP_MAX_PERIODS), m):
             t = last + i * ts
             w = self._window(t)
             if w is None:
@@ -733,7 +738,7 @@ class JointControllerNode(Node):
                 w = self._blended(w, t)
             u_ff = self.feedforward(w) if self._segments else 0.0
             self.controller.step_applied(y0 + (y - y0) * i / m, w[:, j], u_ff, hold)
-        self.caught_up += m - 1
+        self.caught_up += m - max(1, m - CATCH_UP_MAX_PERIODS)
 
     def _blended(self, w: np.ndarray, stamp: int) -> np.ndarray:
         """The window with this joint's reference blended in from the angle measured at the
@@ -806,6 +811,7 @@ class JointControllerNode(Node):
             "foreign_states_refused": st.refused_total,
             "foreign_state_writers": ", ".join(f"{n}: {c}" for n, c in st.refused.items()),
             "superseded_states": st.superseded,
+            "empty_doorbells": st.empty_rings,
             "design_pending": self._designer.busy,
             "caught_up_states": self.caught_up,
         }
