@@ -367,6 +367,7 @@ def test_stalled_controller_is_late_then_safe_and_recovers_when_it_resumes(runni
     graph, watch = running
     v0 = watch.settled()
     late0, misses0 = int(v0["late_commands"]), int(v0["misses"])
+    bad0 = int(v0["bad_stamps"])
     trips0, recoveries0 = int(v0["watchdog_trips"]), int(v0["recoveries"])
     # Then the controller itself stalls.
     proc = graph.procs["gpc_knee"]
@@ -383,8 +384,9 @@ def test_stalled_controller_is_late_then_safe_and_recovers_when_it_resumes(runni
     v = watch.drive("knee")[2]
     assert int(v["watchdog_trips"]) > trips0
     assert int(v["misses"]) >= misses0 + WATCHDOG
-    # The answers to the states it held while stopped came after their ticks: late, not used.
-    assert int(v["late_commands"]) > late0
+    # The answers to the states it held while stopped came after their ticks: not used, as
+    # late, or (stamped more than stamp_tolerance_s before the current state) as bad stamps.
+    assert int(v["late_commands"]) + int(v["bad_stamps"]) > late0 + bad0
     watch.spin_until(lambda: watch.driven("hip"), WAIT_S, "the hip driven")
     watch.assert_states_finite_and_in_range()
     _stopped_cleanly(graph)

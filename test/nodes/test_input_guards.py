@@ -121,14 +121,19 @@ def test_an_implausible_reference_is_refused_whole(graph, P, case, reason) -> No
     elif case == "future":
         t0 += 10**15
     msg = cv.TrajectoryWriter(names, len(times)).fill(t0, times, pos, vel)
-    segments = list(hip._segments)
     before = hip.implausible_references + hip.bad_references
     assert graph.spin_until(lambda: pub.get_subscription_count() >= 2, 5.0)
     pub.publish(msg)
     assert graph.spin_until(lambda: hip.implausible_references + hip.bad_references > before,
                             5.0)
     assert reason in hip.last_error, hip.last_error
-    assert all(a is b for a, b in zip(hip._segments, segments))   # never used
+    # Never used: no segment in use is the attack's (the gait is never all zero, has more than
+    # two points, stays inside the bounds and near now; every attack message breaks one).
+    for sg in hip._segments:
+        q, v = sg.seg.positions, sg.seg.velocities
+        assert len(sg.seg.times_ns) > 2 and not np.all(q == 0.0)
+        assert np.all(np.abs(q) < 2.9) and np.all(np.abs(v) < 100.0)
+        assert abs(sg.seg.start_ns - plant.stamp_ns) < 10**10
     status = hip.diagnostics_status()
     assert status.level >= b"\x01" and "reference refused" in status.message
     graph.spin_for(0.5)
