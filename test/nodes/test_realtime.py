@@ -177,6 +177,13 @@ def test_a_command_stamped_far_from_its_state_is_refused_as_a_bad_stamp(graph, P
     assert plant.bad_stamps == [2, 0] and plant.late == [plant.late[0], plant.late[1]]
     values = cv.diagnostic_values(plant.diagnostics_statuses()[1])
     assert values["bad_stamps"] == "2"
+    # One period old: valid, within the tolerance, but past its tick: late, not used.
+    late = JointState(name=["hip"], effort=[7.0])
+    late0 = plant.late[0]
+    cv.ns_to_time(plant.stamp_ns - plant.dt_ns, late.header.stamp)
+    assert plant._on_command(0, late) is True
+    assert plant.late[0] == late0 + 1 and plant.bad_stamps == [2, 0]
+    assert plant._fresh_u[0] != 7.0 or not plant._fresh[0]
     ok = JointState(name=["hip"], effort=[1.0])
     cv.ns_to_time(plant.stamp_ns, ok.header.stamp)
     assert plant._on_command(0, ok) is True
