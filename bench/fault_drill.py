@@ -327,10 +327,16 @@ class Drill:
     def second_writer(self) -> Row:
         row = Row("5", "second writer: +50 N m on /hip/command answering each state")
         t0, t1 = self.run_timed(lambda: self.attacker.start_second_writer("hip", 50.0))
+        return self.judge_command_attack(row, t0, t1, 50.0, "the foreign one")
+
+    def judge_command_attack(self, row: Row, t0: float, t1: float, value: float,
+                             what: str, prefix: str = "") -> Row:
+        """A foreign writer sent ``value`` on /hip/command in [t0, t1]: whose torque reached
+        the drive, then the common judgement."""
         share, n = self.obs.controller_share("hip", t0 + 0.2, t1)
-        foreign, _ = self.obs.foreign_share("hip", 50.0, t0 + 0.2, t1)
-        row.response = (f"genuine hip command applied in {share:.0%} of {n} periods, the "
-                        f"foreign one in {foreign:.0%}")
+        foreign, _ = self.obs.foreign_share("hip", value, t0 + 0.2, t1)
+        row.response = (f"{prefix}genuine hip command applied in {share:.0%} of {n} periods, "
+                        f"{what} in {foreign:.0%}")
         if foreign > 0.02:
             row.failures.append("foreign commands applied")
         self.judge(row, t0, t1, "command:hip")
@@ -346,14 +352,8 @@ class Drill:
         row = Row(rid, f"flood {rate / 1000:g} kHz on /hip/command, {stamps} stamps")
         t0, t1 = self.run_timed(
             lambda: self.attacker.start_command_flood("hip", rate, stamps, value=40.0))
-        share, n = self.obs.controller_share("hip", t0 + 0.2, t1)
-        foreign, _ = self.obs.foreign_share("hip", 40.0, t0 + 0.2, t1)
-        row.response = (f"{self.attacker.rate():.0f} msg/s achieved; genuine hip command "
-                        f"applied in {share:.0%} of {n} periods, the flood's in {foreign:.0%}")
-        if foreign > 0.02:
-            row.failures.append("foreign commands applied")
-        self.judge(row, t0, t1, "command:hip")
-        return row
+        return self.judge_command_attack(row, t0, t1, 40.0, "the flood's",
+                                         f"{self.attacker.rate():.0f} msg/s achieved; ")
 
     def parameters(self, rid: str, node: str, values: dict, title: str) -> Row:
         row = Row(rid, title)

@@ -14,7 +14,7 @@ from typing import Sequence
 import numpy as np
 
 from gpcleg_ros.core.gait import GaitReference
-from gpcleg_ros.core.gpc import JointController, SisoModel, feedforward_command
+from gpcleg_ros.core.gpc import JointController, SisoModel, discretize_zoh, feedforward_command
 from gpcleg_ros.core.plant import LegPlant
 
 
@@ -84,3 +84,29 @@ def simulate(
         t_s=t_all[:n], q_ref_rad=out["ref"], q_meas_rad=out["meas"], q_true_rad=out["true"],
         command=out["u"], effort_Nm=out["eff"], voltage_V=out["v"], current_A=out["i"], saturated=sat,
     )
+
+
+def linear_loop_decay(ctl: JointController, model: SisoModel, n: int, k1: int, k2: int,
+                      width: int, y0_rad: float = 0.01) -> float:
+    """Measured decay factor per sample of ``ctl`` closed on ``model`` (ZOH-discretised at
+    the controller's sample time), reference 0, from an initial offset ``y0_rad``:
+    (RMS of y over [k2, k2 + width) / RMS over [k1, k1 + width)) ** (1 / (k2 - k1)).
+
+    An independent check of computed closed-loop poles: for a stable linear loop it tends to
+    the largest pole magnitude.
+    """
+    c = discretize_zoh(model, ctl.sample_time_s)
+    y, u = np.zeros(n), np.zeros(n)
+    ctl.reset(0.0)
+    w = np.zeros(ctl.preview_samples + 1)
+    for t in range(n):
+        if t == 0:
+            y[t] = y0_rad
+        else:
+            y[t] = (-c.a[1] * y[t - 1] + c.b[0] * u[t - 1]
+                    + ((-c.a[2] * y[t - 2] + c.b[1] * u[t - 2]) if t >= 2 else 0.0))
+        u[t] = ctl.step(y[t], w).u
+
+    def rms(a: np.ndarray) -> float:
+        return float(np.sqrt(np.mean(a ** 2)))
+    return (rms(y[k2:k2 + width]) / rms(y[k1:k1 + width])) ** (1.0 / (k2 - k1))

@@ -62,7 +62,7 @@ import math
 import random
 import struct
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -489,44 +489,43 @@ class GraphObserver:
         """(fraction, periods): periods in [t0, t1] (by /motor_states arrival) whose applied
         torque was the genuine controller's answer to the previous state (module docstring).
         Torque command mode only."""
-        j = JOINTS.index(joint)
-        m = DEFAULT_MOTORS[j]
-        rkt = m.gear_ratio * m.torque_constant_NmA
-        peak = m.peak_torque_Nm
-        by_stamp = self.cmd_by_stamp[joint]
+        peak = DEFAULT_MOTORS[JOINTS.index(joint)].peak_torque_Nm
         n = good = 0
-        for t, stamp, volt, cur in self.motor:
-            if t < t0 or t > t1:
-                continue
+        for applied, u in self._applied(joint, t0, t1):
             n += 1
-            u = by_stamp.get(stamp - self.dt_ns)
-            if u is None or volt[j] == 0.0:
+            if u is None or applied is None:
                 continue
-            applied = cur[j] * rkt
             want = min(max(u, -peak), peak)
             if abs(applied - want) <= 1e-6 * max(1.0, abs(want)):
                 good += 1
         return (good / n if n else float("nan")), n
+
+    def _applied(self, joint: str, t0: float, t1: float
+                 ) -> Iterator[tuple[float | None, float | None]]:
+        """Per /motor_states sample in [t0, t1]: (torque applied over the period before it,
+        N m, None in the safe state (0 V); the genuine controller's answer to the previous
+        state, None when it sent none)."""
+        j = JOINTS.index(joint)
+        m = DEFAULT_MOTORS[j]
+        rkt = m.gear_ratio * m.torque_constant_NmA
+        by_stamp = self.cmd_by_stamp[joint]
+        for t, stamp, volt, cur in self.motor:
+            if t < t0 or t > t1:
+                continue
+            yield (None if volt[j] == 0.0 else cur[j] * rkt), by_stamp.get(stamp - self.dt_ns)
 
     def foreign_share(self, joint: str, value: float, t0: float, t1: float
                       ) -> tuple[float, int]:
         """(fraction, periods): periods in [t0, t1] whose applied torque (as in
         controller_share) was the foreign ``value`` and not the genuine answer: the attack's
         command reached the drive. A held command or a loaded machine does not count here."""
-        j = JOINTS.index(joint)
-        m = DEFAULT_MOTORS[j]
-        rkt = m.gear_ratio * m.torque_constant_NmA
+        m = DEFAULT_MOTORS[JOINTS.index(joint)]
         want = min(max(value, -m.peak_torque_Nm), m.peak_torque_Nm)
-        by_stamp = self.cmd_by_stamp[joint]
         n = bad = 0
-        for t, stamp, volt, cur in self.motor:
-            if t < t0 or t > t1:
-                continue
+        for applied, u in self._applied(joint, t0, t1):
             n += 1
-            if volt[j] == 0.0:
+            if applied is None:
                 continue
-            applied = cur[j] * rkt
-            u = by_stamp.get(stamp - self.dt_ns)
             if abs(applied - want) <= 1e-6 * max(1.0, abs(want)) and \
                     (u is None or abs(u - value) > 1e-9):
                 bad += 1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from gpcleg_ros.core.closed_loop import linear_loop_decay
 from gpcleg_ros.core.gpc import (
     PAPER_GPC,
     PAPER_K_GPC,
@@ -292,25 +293,6 @@ def test_ill_conditioned_design_names_the_matrix_its_condition_number_and_the_tu
 
 
 # ----------------------------------------------------------------- closed-loop stability
-def _linear_loop_decay(ctl: GpcIController, model: SisoModel, n: int, k1: int, k2: int,
-                       width: int) -> float:
-    """Decay factor per sample of the controller itself (integrator included) closed on the
-    ZOH model, w = 0, from a 0.01 rad initial offset: (rms late / rms early)^(1/(k2-k1))."""
-    c = discretize_zoh(model, ctl.sample_time_s)
-    y, u = np.zeros(n), np.zeros(n)
-    ctl.reset(0.0)
-    w = np.zeros(ctl.preview_samples + 1)
-    for t in range(n):
-        if t == 0:
-            y[t] = 0.01
-        else:
-            y[t] = (-c.a[1] * y[t - 1] + c.b[0] * u[t - 1]
-                    + ((-c.a[2] * y[t - 2] + c.b[1] * u[t - 2]) if t >= 2 else 0.0))
-        u[t] = ctl.step(y[t], w).u
-    rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
-    return (rms(y[k2 : k2 + width]) / rms(y[k1 : k1 + width])) ** (1.0 / (k2 - k1))
-
-
 def test_paper_and_fast_designs_are_stable_with_their_integrators() -> None:
     import yaml
     from pathlib import Path
@@ -359,7 +341,7 @@ def test_closed_loop_poles_match_the_simulated_decay(ki: float) -> None:
     model, params = PAPER_GPC["hip"]
     p = replace(params, ki_Nm_per_rad_s=ki)
     rho = float(np.max(np.abs(GpcDesign.build(model, p).closed_loop_poles())))
-    measured = _linear_loop_decay(GpcIController(model, p), model, 400, 100, 250, 50)
+    measured = linear_loop_decay(GpcIController(model, p), model, 400, 100, 250, 50)
     assert measured == pytest.approx(rho, rel=5e-3), (measured, rho)
     if rho >= 1.0:
         with pytest.raises(ValueError, match="unstable"):

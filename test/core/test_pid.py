@@ -84,7 +84,8 @@ def test_paper_pid_closed_loops_are_stable_and_huge_kp_is_refused() -> None:
     import re
     from dataclasses import replace
 
-    from gpcleg_ros.core.gpc import PAPER_GPC, discretize_zoh
+    from gpcleg_ros.core.closed_loop import linear_loop_decay
+    from gpcleg_ros.core.gpc import PAPER_GPC
     from gpcleg_ros.core.pid import check_pid_closed_loop_stable, pid_closed_loop_poles
 
     for joint in ("hip", "knee"):
@@ -102,19 +103,7 @@ def test_paper_pid_closed_loops_are_stable_and_huge_kp_is_refused() -> None:
         p = replace(PAPER_PID["hip"], kp=kp, ki=ki, kd=kd)
         model = PAPER_GPC["hip"][0]
         rho = float(np.max(np.abs(pid_closed_loop_poles(p, model))))
-        c = discretize_zoh(model, p.sample_time_s)
-        ctl = PidController(p)
-        n = 600
-        y, u = np.zeros(n), np.zeros(n)
-        for t in range(n):
-            if t == 0:
-                y[t] = 0.01
-            else:
-                y[t] = (-c.a[1] * y[t - 1] + c.b[0] * u[t - 1]
-                        + ((-c.a[2] * y[t - 2] + c.b[1] * u[t - 2]) if t >= 2 else 0.0))
-            u[t] = ctl.step(y[t], np.array([0.0])).u
-        rms = lambda a: float(np.sqrt(np.mean(a**2)))  # noqa: E731
-        measured = (rms(y[400:450]) / rms(y[150:200])) ** (1.0 / 250)
+        measured = linear_loop_decay(PidController(p), model, 600, 150, 400, 50)
         assert measured == pytest.approx(rho, rel=1e-2), (kp, ki, kd, measured, rho)
 
 
