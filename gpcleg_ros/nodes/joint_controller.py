@@ -546,7 +546,7 @@ class JointControllerNode(Node):
                     f"({count} messages); pinned to '{self._state_pin.pinned_node}'",
                     log=count == 1 or count % 1000 == 0)
 
-    def _alarm(self, level: bytes, text: str, log: bool = True) -> None:
+    def _alarm(self, level: int, text: str, log: bool = True) -> None:
         """An input was refused or the controller re-initialised: reported on /diagnostics
         for ALARM_HOLD_S (WARN or ERROR), logged when ``log``."""
         now = time.monotonic()
@@ -554,7 +554,12 @@ class JointControllerNode(Node):
             self._alarm_level, self._alarm_text = level, text
         self._alarm_wall = now
         if log:
-            (self.get_logger().error if level == cv.ERROR else self.get_logger().warning)(text)
+            # One call site per severity: rclpy's logger fixes a call site's severity at its
+            # first call ("Logger severity cannot be changed between calls").
+            if level == cv.ERROR:
+                self.get_logger().error(text)
+            else:
+                self.get_logger().warning(text)
             self._diag_due = True
 
     def _judging_time_ns(self) -> int | None:

@@ -136,6 +136,12 @@ class Drill:
             seen = [r.short() for r in self.obs.reports(t0, t1 + 1.5)]
             problems.append(f"not reported on /diagnostics by {expect.where} mentioning "
                             f"{expect.keyword!r}; new non-OK statuses seen: {seen or 'none'}")
+        # Every attack here is one a node must refuse by design: an exception caught by a
+        # node's guard means a defence failed and the guard hid it.
+        caught = {n.get_name(): n.guard.last_error for n in self.graph.nodes
+                  if getattr(n, "guard", None) is not None and n.guard.total}
+        if caught:
+            problems.append(f"exceptions caught by the nodes' guards: {caught}")
         if not s.in_range:
             problems.append("positions left the joint range: [min, max] per joint "
                             f"{np.round(s.q_range_deg, 2).tolist()} deg")

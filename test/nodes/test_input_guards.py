@@ -205,3 +205,24 @@ def test_tracking_is_back_soon_after_the_whole_process_stalls(graph, P, stall_s)
     after = rms_deg(t_end + int(1.5e9), t_end + int(3.0e9))
     assert np.all(after < 2.0 * before + 1.0), (before, after, [c.reinits for c in
                                                                  ctls.values()])
+
+
+def test_a_foreign_state_writer_is_refused_and_reported_without_a_callback_error(graph, P) -> None:
+    """A second writer on /joint_states (after WARN-level alarms of the same controller):
+    refused, ERROR naming it, and no exception on the way (regression: the alarm's logging
+    raised 'Logger severity cannot be changed between calls', which the guard then caught)."""
+    plant, _, ctls = _graph(graph, P)
+    hip = ctls["hip"]
+    hip._alarm(1, "a WARN first, from the same call site", log=True)
+    node = graph.add(rclpy.create_node("state_forger", context=graph.ctx))
+    pub = node.create_publisher(JointState, "/joint_states", common.STATE_PUB_QOS)
+    w = cv.JointStateWriter(JOINTS)
+    for _ in range(20):
+        pub.publish(w.fill(plant.stamp_ns, np.full(2, 0.3), np.zeros(2), np.zeros(2)))
+        graph.spin_for(0.01)
+    assert graph.spin_until(lambda: hip._state_pin.stats.refused.get("state_forger", 0) >= 20,
+                            5.0)
+    assert hip.guard.total == 0, hip.guard.last_error
+    status = hip.diagnostics_status()
+    assert status.level == b"\x02" and "foreign writer 'state_forger'" in status.message
+    assert hip._state_pin.pinned_node == "leg_plant" and not plant.safe[0]
