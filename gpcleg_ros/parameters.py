@@ -13,9 +13,10 @@ uses from then on. At run time :class:`RuntimeUpdater` installs an
 node build what the new values imply (for instance a new controller) and only then accepts;
 anything that fails is refused with the reason and the old value stays in force.
 
-Parameters are declared with ``dynamic_typing=True`` so a YAML ``100`` for a float parameter
-is accepted (converted to 100.0) and a wrong type is refused by the rule's message instead of
-rclpy's generic type error.
+Parameters are statically typed (``ros2 param describe`` shows the type, the unit, the rule
+and, for a simple bound, the range). A value that loses nothing by conversion is taken as the
+declared type (an integer for a double, an empty list of any type for an array: :func:`coerce`);
+any other type is refused with a message naming the type received (:func:`type_rule`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import yaml
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -64,6 +66,16 @@ def _show(value: Any) -> str:
 # --------------------------------------------------------------------------------------------
 # Checks: each converts a raw parameter value and raises Rule with the rule it broke.
 # --------------------------------------------------------------------------------------------
+def _typed(check: Check, rule: str, ros_type: Parameter.Type,
+           ros_range: FloatingPointRange | IntegerRange | None = None) -> Check:
+    """Attach to a check its rule text, its ROS parameter type and the descriptor range that
+    expresses its bounds (inclusive: a strict bound is the next double, exact for doubles)."""
+    check.rule = rule  # type: ignore[attr-defined]
+    check.ros_type = ros_type  # type: ignore[attr-defined]
+    check.ros_range = ros_range  # type: ignore[attr-defined]
+    return check
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
@@ -94,8 +106,13 @@ def floating(*, gt: float | None = None, ge: float | None = None, lt: float | No
             raise Rule(rule)
         return x
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    lo = ge if ge is not None else (math.nextafter(gt, math.inf) if gt is not None
+                                    else -math.inf)
+    hi = le if le is not None else (math.nextafter(lt, -math.inf) if lt is not None
+                                    else math.inf)
+    return _typed(check, rule, Parameter.Type.DOUBLE,
+                  FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)
+                  if (lo, hi) != (-math.inf, math.inf) else None)
 
 
 def integer(*, ge: int | None = None, le: int | None = None) -> Check:
@@ -118,8 +135,11 @@ def integer(*, ge: int | None = None, le: int | None = None) -> Check:
             raise Rule(rule)
         return int(v)
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    rng = None
+    if ge is not None or le is not None:
+        rng = IntegerRange(from_value=int(ge if ge is not None else -2**63),
+                           to_value=int(le if le is not None else 2**63 - 1), step=1)
+    return _typed(check, rule, Parameter.Type.INTEGER, rng)
 
 
 def boolean() -> Check:
@@ -131,8 +151,7 @@ def boolean() -> Check:
             raise Rule(rule)
         return v
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    return _typed(check, rule, Parameter.Type.BOOL)
 
 
 def choice(options: Sequence[str]) -> Check:
@@ -145,8 +164,7 @@ def choice(options: Sequence[str]) -> Check:
             raise Rule(rule)
         return v
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    return _typed(check, rule, Parameter.Type.STRING)
 
 
 def string(*, nonempty: bool = False) -> Check:
@@ -158,8 +176,7 @@ def string(*, nonempty: bool = False) -> Check:
             raise Rule(rule)
         return v
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    return _typed(check, rule, Parameter.Type.STRING)
 
 
 def float_list(*, length: int | Sequence[int] | None = None, element: Check | None = None
@@ -193,8 +210,7 @@ def float_list(*, length: int | Sequence[int] | None = None, element: Check | No
                 raise Rule(f"{rule}; element {i} = {x!r}: {exc}") from None
         return tuple(out)
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    return _typed(check, rule, Parameter.Type.DOUBLE_ARRAY)
 
 
 def string_list(*, options: Sequence[str] | None = None, nonempty: bool = True,
@@ -219,8 +235,7 @@ def string_list(*, options: Sequence[str] | None = None, nonempty: bool = True,
             raise Rule(rule)
         return tuple(items)
 
-    check.rule = rule  # type: ignore[attr-defined]
-    return check
+    return _typed(check, rule, Parameter.Type.STRING_ARRAY)
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,15 +257,35 @@ class Spec:
     def rule(self) -> str:
         return getattr(self.check, "rule", "")
 
+    @property
+    def ros_type(self) -> Parameter.Type:
+        """The parameter's ROS type: the check's, else inferred from a non-empty default."""
+        t = getattr(self.check, "ros_type", None)
+        if t is None:
+            t = Parameter.Type.from_parameter_value(_default_for_declare(self.default))
+            if t in (Parameter.Type.NOT_SET, Parameter.Type.BYTE_ARRAY):
+                raise TypeError(f"spec {self.name!r}: give its check a ros_type (the default "
+                                f"{self.default!r} does not tell the type)")
+        return t
+
     def descriptor(self) -> ParameterDescriptor:
+        """Statically typed, with the unit in the description, the rule as the additional
+        constraints and, for a simple bound, the range (what ``ros2 param describe`` shows)."""
         unit = f" [{self.unit}]" if self.unit else ""
-        return ParameterDescriptor(
+        d = ParameterDescriptor(
             name=self.name,
+            type=self.ros_type.value,
             description=f"{self.description}{unit}",
             additional_constraints=self.rule,
             read_only=self.read_only,
-            dynamic_typing=True,
+            dynamic_typing=False,
         )
+        rng = getattr(self.check, "ros_range", None)
+        if isinstance(rng, FloatingPointRange):
+            d.floating_point_range = [rng]
+        elif isinstance(rng, IntegerRange):
+            d.integer_range = [rng]
+        return d
 
     def validate(self, value: Any) -> Any:
         """Converted value, or ParameterError naming this parameter."""
@@ -267,16 +302,180 @@ def _default_for_declare(default: Any) -> Any:
     return default
 
 
-def declare(node: Node, specs: Iterable[Spec]) -> dict[str, Any]:
-    """Declare every spec on ``node`` and return the validated start-up values.
+#: How ros2cli names the types (``ros2 param describe``).
+TYPE_NAMES = {
+    Parameter.Type.NOT_SET: "not set", Parameter.Type.BOOL: "boolean",
+    Parameter.Type.INTEGER: "integer", Parameter.Type.DOUBLE: "double",
+    Parameter.Type.STRING: "string", Parameter.Type.BYTE_ARRAY: "byte array",
+    Parameter.Type.BOOL_ARRAY: "boolean array", Parameter.Type.INTEGER_ARRAY: "integer array",
+    Parameter.Type.DOUBLE_ARRAY: "double array", Parameter.Type.STRING_ARRAY: "string array",
+}
+_ARRAYS = frozenset({Parameter.Type.BYTE_ARRAY, Parameter.Type.BOOL_ARRAY,
+                     Parameter.Type.INTEGER_ARRAY, Parameter.Type.DOUBLE_ARRAY,
+                     Parameter.Type.STRING_ARRAY})
+_NUMBER_TEXT = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*")
 
-    Raises ParameterError for the first value that breaks its rule (after declaring all, so
-    ``ros2 param list`` would show them if the caller chose to continue).
+
+def _as_double(x: Any) -> float | None:
+    """``x`` as a double when it is one, an integer or text that spells a number."""
+    if isinstance(x, bool):
+        return None
+    if isinstance(x, (int, float)):
+        return float(x)
+    if isinstance(x, str) and _NUMBER_TEXT.fullmatch(x):
+        return float(x)
+    return None
+
+
+def coerce(value: Any, ros_type: Parameter.Type) -> Any:
+    """``value`` as the declared ``ros_type`` takes it, where that loses nothing:
+
+    - an integer for a double (YAML ``100``, ``ros2 param set ... 0``), integers in a double
+      array;
+    - text that spells a number for a double (or in a double array). YAML 1.1 reads
+      ``1e-4`` (an exponent without a decimal point) as text, and ros2cli and rclpy type
+      every value with it: ``ros2 param set x 1e-4``, and also ``ros2 param load`` of a
+      ``ros2 param dump``, because rclpy's ``parameter_dict_from_yaml_file`` re-reads
+      ``str(value)``, which is ``1e-05`` for 1.0e-05. Refusing them would make a dump of any
+      double below 1e-4 impossible to load (see :func:`text_number_note`);
+    - an empty list of any type (YAML ``[]`` has none: rcl gives no value, ros2cli a boolean
+      array) or no value at all, for an array.
+
+    Anything else is returned unchanged (and refused by :func:`type_rule`)."""
+    if ros_type == Parameter.Type.DOUBLE and not isinstance(value, float):
+        x = _as_double(value)
+        return value if x is None else x
+    if ros_type in _ARRAYS:
+        if value is None or _is_array(value) and len(value) == 0:
+            return []
+        if ros_type == Parameter.Type.DOUBLE_ARRAY and _is_array(value):
+            xs = [_as_double(x) for x in value]
+            if all(x is not None for x in xs):
+                return xs
+    return value
+
+
+def text_number_note(name: str, raw: Any, value: Any) -> str:
+    """A note when ``raw`` held text taken as a number by :func:`coerce` (else "")."""
+    texts = [raw] if isinstance(raw, str) else \
+        [x for x in raw if isinstance(x, str)] if _is_array(raw) else []
+    if not texts or raw is value:
+        return ""
+    return (f"parameter '{name}': the text {', '.join(repr(t) for t in texts)} was taken as "
+            f"the number {value!r} (YAML 1.1, which ros2cli uses, reads an exponent without "
+            f"a decimal point as text: on the command line write "
+            f"{', '.join(_number_spelling(t) for t in texts)}; ros2 param load makes such "
+            f"text of a file's small doubles itself)")
+
+
+def type_of(value: Any) -> Parameter.Type | None:
+    """The ROS type rclpy gives ``value`` (None when it has none, e.g. a mixed list)."""
+    try:
+        return Parameter.Type.from_parameter_value(value)
+    except TypeError:
+        return None
+
+
+def type_rule(value: Any, ros_type: Parameter.Type) -> str | None:
+    """The rule text when ``value`` (already coerced) is not of ``ros_type``, else None. It
+    names the type received and, for text that reads as a number, how to write the number
+    so that YAML 1.1 (ros2cli's parser) reads it as one: ``1e-4`` is text there."""
+    got = type_of(value)
+    if got == ros_type or ros_type in _ARRAYS and _is_array(value) and len(value) == 0:
+        return None
+    rule = f"must be {_article(TYPE_NAMES[ros_type])}; got " + \
+        (_article(TYPE_NAMES[got]) if got is not None else "a list of mixed types")
+    texts = [value] if isinstance(value, str) else \
+        [v for v in value if isinstance(v, str)] if isinstance(value, (list, tuple)) else []
+    numeric = ros_type in (Parameter.Type.DOUBLE, Parameter.Type.INTEGER,
+                           Parameter.Type.DOUBLE_ARRAY, Parameter.Type.INTEGER_ARRAY)
+    if numeric and texts and all(_NUMBER_TEXT.fullmatch(t) for t in texts):
+        fixed = [_number_spelling(t) for t in texts]
+        rule += (f" ({', '.join(repr(t) for t in texts)} is text to YAML 1.1, which "
+                 f"ros2cli uses: an exponent needs a decimal point; write "
+                 f"{', '.join(fixed)})")
+    return rule
+
+
+def _article(noun: str) -> str:
+    return ("an " if noun[0] in "aeiou" else "a ") + noun
+
+
+def _number_spelling(text: str) -> str:
+    """``1e-4`` -> ``1.0e-4``: the same number spelled so that YAML 1.1 reads a float."""
+    t = text.strip()
+    mantissa, _, exponent = t.lower().partition("e")
+    if "." not in mantissa:
+        mantissa += ".0"
+    elif mantissa.endswith("."):
+        mantissa += "0"
+    elif mantissa.startswith(("-.", "+.", ".")):
+        mantissa = mantissa.replace(".", "0.", 1)
+    return mantissa + ("e" + exponent if exponent else "")
+
+
+def node_specs(node: Node) -> dict[str, Spec]:
+    """The specs declared on ``node`` through :func:`declare` (by name). The first call
+    also installs the pre-set callback that coerces run-time values (:func:`coerce`)."""
+    reg = getattr(node, "_gpcleg_specs", None)
+    if reg is None:
+        reg = {}
+        node._gpcleg_specs = reg  # type: ignore[attr-defined]
+
+        def pre_set(params: list[Parameter]) -> list[Parameter]:
+            out = []
+            for p in params:
+                spec = reg.get(p.name)
+                if spec is not None and p.type_ != Parameter.Type.NOT_SET:
+                    v = coerce(p.value, spec.ros_type)
+                    if v is not p.value and type_of(v) == spec.ros_type:
+                        p = Parameter(p.name, spec.ros_type, v)
+                out.append(p)
+            return out
+
+        node.add_pre_set_parameters_callback(pre_set)
+    return reg
+
+
+def start_value(spec: Spec, raw: Any) -> Any:
+    """The value to declare ``spec`` with, from its override ``raw`` (or default): coerced to
+    its type and checked by its rule; ParameterError naming the type or the rule."""
+    raw = _default_for_declare(raw)
+    value = coerce(raw, spec.ros_type)
+    rule = type_rule(value, spec.ros_type)
+    if rule is not None:
+        raise ParameterError(spec.name, raw, rule)
+    spec.validate(value)
+    return value
+
+
+def declare(node: Node, specs: Iterable[Spec]) -> dict[str, Any]:
+    """Declare every spec on ``node`` (statically typed, see :meth:`Spec.descriptor`) and
+    return the validated start-up values.
+
+    A start-up value (parameters file, ``-p``, ``parameter_overrides``) is coerced to the
+    declared type and checked by its rule before rclpy sees it, so that a wrong one raises
+    ParameterError naming the parameter, the value and the type or rule it broke.
     """
     specs = list(specs)
+    reg = node_specs(node)
+    overrides = getattr(node, "_parameter_overrides", {}) or {}
     for s in specs:
-        if not node.has_parameter(s.name):
-            node.declare_parameter(s.name, _default_for_declare(s.default), s.descriptor())
+        if node.has_parameter(s.name):
+            continue
+        raw = overrides[s.name].value if s.name in overrides else s.default
+        value = start_value(s, raw)
+        note = text_number_note(s.name, raw, value)
+        if note:
+            node.get_logger().info(note)
+        reg[s.name] = s
+        if isinstance(value, list) and not value:
+            # rclpy infers a type from the value, and an empty list has none: declare the
+            # type, then set the empty value with it (an empty list keeps its type).
+            node.declare_parameter(s.name, s.ros_type, s.descriptor(), ignore_override=True)
+            Node.set_parameters(node, [Parameter(s.name, s.ros_type, [])])  # not a user set
+        else:
+            node.declare_parameter(s.name, value, s.descriptor(), ignore_override=True)
     return validate_all(specs, {s.name: node.get_parameter(s.name).value for s in specs})
 
 
@@ -335,23 +534,32 @@ class RuntimeUpdater:
         self.refusals = 0
         self.last_refusal = ""
         node.add_on_set_parameters_callback(self._on_set)
+        # The node's typed set (nodes/base.py) reports its own refusals through this one.
+        node._gpcleg_updater = self  # type: ignore[attr-defined]
 
     @property
     def values(self) -> dict[str, Any]:
         """The validated values currently in force."""
         return dict(self._values)
 
-    def _refuse(self, reason: str) -> SetParametersResult:
+    def refuse(self, reason: str) -> SetParametersResult:
+        """Count, log (WARN) and return a refusal; quiet while the node tries several keys
+        as one change (nodes/base.py), whose refusal is then reported key by key."""
+        if getattr(self._node, "_parameter_trial", False):
+            return SetParametersResult(successful=False, reason=reason)
         self.refusals += 1
         self.last_refusal = reason
         self._node.get_logger().warning(f"set_parameters refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
+    _refuse = refuse
+
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         new = dict(self._values)
         changed: set[str] = set()
         for p in params:
-            if p.name in self._frozen:
+            if p.name in self._frozen and not same_value(p.value,
+                                                     self._node.get_parameter(p.name).value):
                 return self._refuse(f"parameter '{p.name}' cannot change at run time: "
                                     f"{self._frozen[p.name]}")
             spec = self._specs.get(p.name)
@@ -377,6 +585,19 @@ class RuntimeUpdater:
                                 f"{type(exc).__name__}: {exc}; nothing changed")
         self._values = new
         return SetParametersResult(successful=True)
+
+
+def _is_array(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) or type(v).__name__ == "array"
+
+
+def same_value(a: Any, b: Any) -> bool:
+    """Whether two parameter values are the same value (arrays by their items)."""
+    if _is_array(a) or _is_array(b):
+        return _is_array(a) and _is_array(b) and list(a) == list(b)
+    if isinstance(a, bool) or isinstance(b, bool):
+        return type(a) is type(b) and a == b
+    return a == b
 
 
 def describe(specs: Iterable[Spec]) -> list[tuple[str, str, str, str]]:
@@ -417,6 +638,7 @@ class ParamsSection:
     path: str                 # the file, as given on the command line
     name: str                 # the section name as written ("gpc_hip", "/**", "/ns/gpc_hip")
     params: tuple[str, ...]   # its parameter names, nested maps flattened with "."
+    values: tuple[Any, ...] = ()  # their values as YAML reads them, in the same order
 
     @property
     def wildcard(self) -> bool:
@@ -429,12 +651,12 @@ class ParamsSection:
         return re.fullmatch(name.replace("/*", r"(/\w+)"), fqn) is not None
 
 
-def _flatten(prefix: str, body: Any, out: list[str]) -> None:
+def _flatten(prefix: str, body: Any, out: list[tuple[str, Any]]) -> None:
     if isinstance(body, dict) and body:
         for k, v in body.items():
             _flatten(f"{prefix}.{k}" if prefix else str(k), v, out)
     elif prefix:
-        out.append(prefix)
+        out.append((prefix, body))
 
 
 def read_params_file(path: str | os.PathLike[str]) -> list[ParamsSection]:
@@ -464,9 +686,10 @@ def read_params_file(path: str | os.PathLike[str]) -> list[ParamsSection]:
             return
         for key, value in body.items():
             if key == "ros__parameters":
-                out: list[str] = []
+                out: list[tuple[str, Any]] = []
                 _flatten("", value, out)
-                sections.append(ParamsSection(p, "/".join(names), tuple(out)))
+                sections.append(ParamsSection(p, "/".join(names), tuple(k for k, _ in out),
+                                              tuple(v for _, v in out)))
             else:
                 walk(names + [str(key).strip("/")] if str(key) != "/" else names, value)
 
@@ -546,6 +769,68 @@ def context_params_files(context: Any) -> list[str]:
         out.append(ctypes.string_at(files[i]).decode())
         free(files[i], alloc.state)
     free(ctypes.cast(files, ctypes.c_void_p), alloc.state)
+    return out
+
+
+def _loosely_equal(a: Any, b: Any) -> bool:
+    """Whether rcl's and YAML's reading of one value agree (numbers by value: YAML 1.1 reads
+    ``1e-4`` as text, rcl as a double)."""
+    def norm(v: Any) -> Any:
+        if _is_array(v):
+            return [norm(x) for x in v]
+        if isinstance(v, bool) or v is None:
+            return v
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return v
+    return norm(a) == norm(b)
+
+
+def shadowed_overrides(node: Node, sections: Sequence[ParamsSection]) -> list[str]:
+    """Warnings for plain ``-p name:=value`` overrides that are not in force on ``node``.
+
+    rcl merges every ``--params-file`` and ``-p`` into one entry per node name, the entries
+    in the order their names first appear, and rclpy applies a node every entry that matches
+    it in that order. A plain ``-p`` joins the ``/**`` entry; when a parameters file has a
+    ``/**`` section before the node's own (the shipped configs set the motors there), the
+    node's section comes later and wins over the ``-p``. ``-p <node>:name:=value`` joins the
+    node's entry after the file and wins. ``sections``: those of the node's files (to tell a
+    ``-p`` from a file's own ``/**`` value)."""
+    from gpcleg_ros.rcl_ctypes import param_overrides
+    try:
+        handle = node.context.handle
+        with handle:
+            merged = param_overrides(handle.pointer)  # rcl_context_t * = its arguments
+    except (OSError, AttributeError, RuntimeError, TypeError):
+        return []  # nothing to compare with: no warning rather than a wrong one
+    fqn = node.get_fully_qualified_name()
+    overrides = getattr(node, "_parameter_overrides", {}) or {}
+    file_wild: dict[str, Any] = {}
+    file_exact: dict[str, ParamsSection] = {}
+    for sec in sections:
+        if sec.applies_to(fqn):
+            for k, v in zip(sec.params, sec.values):
+                if sec.wildcard:
+                    file_wild[k] = v
+                else:
+                    file_exact[k] = sec
+    out = []
+    for entry, params in merged:
+        if "*" not in entry or not ParamsSection("", entry, ()).applies_to(fqn):
+            continue
+        for key, value in params:
+            if key in file_wild and _loosely_equal(file_wild[key], value):
+                continue  # the file's own wildcard value, not a -p
+            final = overrides.get(key)
+            if final is None or _loosely_equal(final.value, value) or key not in file_exact:
+                continue
+            sec = file_exact[key]
+            out.append(f"-p {key}:={value!r} is not in force: section '{sec.name}' of "
+                       f"{sec.path} sets {key} = {final.value!r}, and a plain -p joins the "
+                       f"'/**' section, which rcl applies before a node's own section; write "
+                       f"-p {node.get_name()}:{key}:={value!r} (or give a later "
+                       "--params-file) to override the file")
     return out
 
 
@@ -637,6 +922,9 @@ def check_parameter_files(node: Node, own: Iterable[str], known: Iterable[str], 
                                  path=next((f for f in files), ""),
                                  suggestions=problems[0][2])
     warnings: list[str] = []
+    for text in shadowed_overrides(node, all_sections) if files else []:
+        warnings.append(text)
+        node.get_logger().warning(text)
     if files and not own_found:
         names = [s.name for s in all_sections]
         wild = [s.name for s in all_sections if s.wildcard and s.applies_to(fqn)]

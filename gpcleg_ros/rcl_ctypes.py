@@ -1,10 +1,12 @@
 """The few rcl / rcutils C calls this package makes itself, through ctypes.
 
-rclpy 7.1.6 (the Jazzy wheels) does not expose two things the safety layer needs: the
-publisher's GID of each message (``nodes/pinned_input.py``) and the ``--params-file`` list of
-a context (``parameters.context_params_files``). Both are public rcl C API; this module binds
-the libraries rclpy itself loaded (not other copies on the library path) and the structures
-those calls take, laid out as in Jazzy's rcutils/allocator.h and rcutils/types/uint8_array.h.
+rclpy 7.1.6 (the Jazzy wheels) does not expose three things the package needs: the
+publisher's GID of each message (``nodes/pinned_input.py``), the ``--params-file`` list of a
+context (``parameters.context_params_files``) and the merged parameter overrides in rcl's
+order (``parameters.shadowed_overrides``). All are public rcl C API; this module binds the
+libraries rclpy itself loaded (not other copies on the library path) and the structures those
+calls take, laid out as in Jazzy's rcutils/allocator.h, rcutils/types/uint8_array.h,
+rcutils/types/string_array.h and rcl_yaml_param_parser/types.h.
 No rclpy import: the callers load rclpy first.
 """
 
@@ -56,3 +58,100 @@ def default_allocator() -> Allocator:
     fn = loaded_library("rcutils").rcutils_get_default_allocator
     fn.restype = Allocator
     return fn()
+
+
+class _Array(ctypes.Structure):
+    """rcl_bool_array_t, rcl_int64_array_t, rcl_double_array_t, rcl_byte_array_t: a values
+    pointer and a size (rcl_yaml_param_parser/types.h); the pointer type is cast per use."""
+
+    _fields_ = [("values", ctypes.c_void_p), ("size", ctypes.c_size_t)]
+
+
+class _StringArray(ctypes.Structure):
+    """rcutils_string_array_t."""
+
+    _fields_ = [("size", ctypes.c_size_t), ("data", ctypes.POINTER(ctypes.c_char_p)),
+                ("allocator", Allocator)]
+
+
+class Variant(ctypes.Structure):
+    """rcl_variant_t: one of its pointers is set."""
+
+    _fields_ = [("bool_value", ctypes.POINTER(ctypes.c_bool)),
+                ("integer_value", ctypes.POINTER(ctypes.c_int64)),
+                ("double_value", ctypes.POINTER(ctypes.c_double)),
+                ("string_value", ctypes.c_char_p),
+                ("byte_array_value", ctypes.POINTER(_Array)),
+                ("bool_array_value", ctypes.POINTER(_Array)),
+                ("integer_array_value", ctypes.POINTER(_Array)),
+                ("double_array_value", ctypes.POINTER(_Array)),
+                ("string_array_value", ctypes.POINTER(_StringArray))]
+
+    def value(self) -> object:
+        """The Python value (None when no pointer is set, e.g. a YAML ``[]``)."""
+        if self.bool_value:
+            return bool(self.bool_value[0])
+        if self.integer_value:
+            return int(self.integer_value[0])
+        if self.double_value:
+            return float(self.double_value[0])
+        if self.string_value is not None:
+            return self.string_value.decode()
+        for field, ctype in (("byte_array_value", ctypes.c_uint8),
+                             ("bool_array_value", ctypes.c_bool),
+                             ("integer_array_value", ctypes.c_int64),
+                             ("double_array_value", ctypes.c_double)):
+            arr = getattr(self, field)
+            if arr:
+                values = ctypes.cast(arr[0].values, ctypes.POINTER(ctype))
+                return [values[i] for i in range(arr[0].size)]
+        if self.string_array_value:
+            s = self.string_array_value[0]
+            return [s.data[i].decode() for i in range(s.size)]
+        return None
+
+
+class NodeParams(ctypes.Structure):
+    """rcl_node_params_t."""
+
+    _fields_ = [("parameter_names", ctypes.POINTER(ctypes.c_char_p)),
+                ("parameter_values", ctypes.POINTER(Variant)),
+                ("num_params", ctypes.c_size_t), ("capacity_params", ctypes.c_size_t)]
+
+
+class Params(ctypes.Structure):
+    """rcl_params_t: one entry per node name, in the order the names first appeared."""
+
+    _fields_ = [("node_names", ctypes.POINTER(ctypes.c_char_p)),
+                ("params", ctypes.POINTER(NodeParams)),
+                ("num_nodes", ctypes.c_size_t), ("capacity_nodes", ctypes.c_size_t),
+                ("allocator", Allocator)]
+
+
+def param_overrides(arguments: int) -> list[tuple[str, list[tuple[str, object]]]]:
+    """The parameter overrides of an ``rcl_arguments_t *`` (every ``--params-file`` and
+    ``-p``, merged as rcl merges them): ``[(node name, [(parameter, value), ...]), ...]`` in
+    rcl's order, which is the order in which rclpy applies them to a node."""
+    rcl = loaded_library("rcl")
+    fn = rcl.rcl_arguments_get_param_overrides
+    fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(Params))]
+    fn.restype = ctypes.c_int
+    out = ctypes.POINTER(Params)()
+    if fn(arguments, ctypes.byref(out)) != 0:
+        raise RuntimeError("rcl_arguments_get_param_overrides failed")
+    if not out:
+        return []
+    try:
+        p = out[0]
+        result = []
+        for i in range(p.num_nodes):
+            node = p.params[i]
+            result.append((p.node_names[i].decode(),
+                           [(node.parameter_names[j].decode(), node.parameter_values[j].value())
+                            for j in range(node.num_params)]))
+        return result
+    finally:
+        fini = loaded_library("rcl_yaml_param_parser").rcl_yaml_node_struct_fini
+        fini.argtypes = [ctypes.POINTER(Params)]
+        fini.restype = None
+        fini(out)

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from trajectory_msgs.msg import JointTrajectory
@@ -45,6 +44,7 @@ from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S, SIDES, GaitDataError, GaitReference
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.base import GpclegNode
 from gpcleg_ros.nodes.guard import CallbackGuard
 from gpcleg_ros.parameters import (ParameterError, Spec, choice, declare, float_list,
                                    floating, integer, string, to_dataclass)
@@ -103,7 +103,7 @@ def gait_reference_specs() -> list[Spec]:
     ] + common.common_specs()
 
 
-class GaitReferenceNode(Node):
+class GaitReferenceNode(GpclegNode):
     """Publishes /gait_reference (see the module docstring)."""
 
     def __init__(self, node_name: str = "gait_reference", *,

@@ -52,6 +52,7 @@ from gpcleg_ros.core.excitation import DEFAULT_PLAN, paper_excitation, tracking_
 from gpcleg_ros.core.identification import IdentificationError, identify_from_arrays
 from gpcleg_ros.core.leg import JOINTS, PHI_NAMES
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.base import GpclegNode
 from gpcleg_ros.nodes.guard import CallbackGuard
 from gpcleg_ros.parameters import (ParameterError, Spec, boolean, choice, declare, floating,
                                    string, string_list, to_dataclass)
@@ -108,7 +109,7 @@ def identifier_specs() -> list[Spec]:
     ] + common.common_specs()
 
 
-class IdentifierNode(Node):
+class IdentifierNode(GpclegNode):
     """Runs the identification experiment (or reads a bag) and publishes the model."""
 
     def __init__(self, node_name: str = "identifier", *,

@@ -54,7 +54,6 @@ from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -66,6 +65,7 @@ from gpcleg_ros.core.gpc import JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.core.reference_check import ReferenceImplausible, ReferenceLimits, check_reference
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.base import GpclegNode
 # The shared parameters live in their own module; their names are re-exported here, where
 # they were first defined.
 from gpcleg_ros.nodes.controller_params import (  # noqa: F401
@@ -102,7 +102,7 @@ ALARM_HOLD_S = 2.0
 CATCH_UP_MAX_PERIODS = 6
 
 
-class JointControllerNode(Node):
+class JointControllerNode(GpclegNode):
     """Base class: subclasses provide the parameter specs and build the core controller."""
 
     #: Used in diagnostics and logs ("gpc", "pid").

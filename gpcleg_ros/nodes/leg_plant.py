@@ -85,6 +85,7 @@ from gpcleg_ros.core.actuator import DriveMode
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.core.plant import LegPlant
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.base import GpclegNode
 from gpcleg_ros.nodes.guard import CallbackGuard
 # The parameters and the run statistics live in their own modules; their names are
 # re-exported here, where they were first defined.
@@ -103,7 +104,7 @@ from gpcleg_ros.parameters import ParameterError, RuntimeUpdater, declare
 FOREIGN_REPORT_S = 2.0
 
 
-class LegPlantNode(Node):
+class LegPlantNode(GpclegNode):
     """The plant node (see the module docstring)."""
 
     def __init__(self, node_name: str = "leg_plant", *,

@@ -43,7 +43,11 @@ def test_checks_convert_and_state_rules() -> None:
                        match=r"parameter 'rate_hz' = -5 is invalid: must be a finite number > 0"):
         spec.validate(-5)
     d = spec.descriptor()
-    assert d.dynamic_typing and "[Hz]" in d.description and d.additional_constraints
+    assert not d.dynamic_typing and "[Hz]" in d.description and d.additional_constraints
+    assert d.type == Parameter.Type.DOUBLE.value
+    # "> 0" is the range from the next double above 0 (exact for doubles) to +inf
+    assert d.floating_point_range[0].from_value == math.nextafter(0.0, 1.0)
+    assert d.floating_point_range[0].to_value == math.inf
 
 
 # ---- start-up ------------------------------------------------------------------------------
@@ -186,7 +190,7 @@ def test_runtime_refusal_keeps_the_old_value_and_controller(ros_context) -> None
     assert node.get_parameter("lambda").value == pytest.approx(1.41e-3)
     assert node.get_parameter("nu").value == 2
     assert node.parameter_values["model_inertia_kgm2"] == pytest.approx(0.0613)
-    assert node._updater.refusals == 6  # rclpy itself refuses the read-only one
+    assert node._updater.refusals == 7  # the read-only one too (rclpy no longer refuses it first)
     values = {kv.key: kv.value for kv in node.diagnostics_status().values}
     assert "cannot change at run time" in values["last_parameter_refusal"]
 
