@@ -472,8 +472,13 @@ def declare(node: Node, specs: Iterable[Spec]) -> dict[str, Any]:
         if isinstance(value, list) and not value:
             # rclpy infers a type from the value, and an empty list has none: declare the
             # type, then set the empty value with it (an empty list keeps its type).
-            node.declare_parameter(s.name, s.ros_type, s.descriptor(), ignore_override=True)
+            # A read-only one gets its descriptor after that set (rclpy refuses the set).
+            writable = s.descriptor()
+            writable.read_only = False
+            node.declare_parameter(s.name, s.ros_type, writable, ignore_override=True)
             Node.set_parameters(node, [Parameter(s.name, s.ros_type, [])])  # not a user set
+            if s.read_only:
+                node.set_descriptor(s.name, s.descriptor())
         else:
             node.declare_parameter(s.name, value, s.descriptor(), ignore_override=True)
     return validate_all(specs, {s.name: node.get_parameter(s.name).value for s in specs})

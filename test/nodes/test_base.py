@@ -6,6 +6,7 @@ AsyncParameterClient and the same YAML handling, reproduced here where it matter
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from rclpy.parameter import (Parameter, get_parameter_value, parameter_dict_from
 from rclpy.parameter_client import AsyncParameterClient
 
 from gpcleg_ros import parameters as prm
+from gpcleg_ros.nodes.bag_recorder import BagRecorderNode
 from gpcleg_ros.nodes.gait_reference import GaitReferenceNode
 from gpcleg_ros.nodes.gpc_controller import GpcControllerNode
 from gpcleg_ros.nodes.identifier import IdentifierNode
@@ -166,12 +168,15 @@ NODES = {
     "leg_plant": lambda ctx, **kw: LegPlantNode(context=ctx, **kw),
     "gait_reference": lambda ctx, **kw: GaitReferenceNode(context=ctx, **kw),
     "identifier": lambda ctx, **kw: IdentifierNode(context=ctx, **kw),
+    "bag_recorder": lambda ctx, **kw: BagRecorderNode(context=ctx, **kw),
 }
 
 
 @pytest.mark.parametrize("name", sorted(NODES))
 def test_dump_starts_the_same_node_and_loads_back_as_no_change(graph, tmp_path, name) -> None:
     shipped = ["--ros-args", "--params-file", str(CONFIG / "paper_100hz.yaml")]
+    if name == "bag_recorder":
+        shipped += ["-p", f"output:={tmp_path / 'bag'}"]
     node = graph.add(NODES[name](graph.ctx, cli_args=shipped))
     cli = Client(graph, name)
     dumped = cli.dump()
@@ -187,6 +192,9 @@ def test_dump_starts_the_same_node_and_loads_back_as_no_change(graph, tmp_path, 
     assert len(res.results) == len(dumped)
     assert getattr(node, "controller", None) is controller
     assert updater is None or updater.refusals == 0
+    if name == "bag_recorder":  # a recorder refuses to write over a bag: remove it first
+        node.close()
+        shutil.rmtree(node.output)
     graph.remove(node)
 
     # the dump starts the node with identical values
