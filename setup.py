@@ -29,7 +29,7 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
     ],
-    install_requires=["setuptools", "numpy", "scipy", "rosbags", "pyyaml", "matplotlib"],
+    install_requires=["setuptools", "numpy", "scipy", "rosbags", "mcap", "pyyaml", "matplotlib"],
     zip_safe=False,
     maintainer="gpcleg_ros developers",
     maintainer_email="gpcleg-ros@example.com",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -62,7 +63,29 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(args: Sequence[str] | None = None) -> int:
+    """Console entry point. Exit codes: 0 done, 2 a bad bag or argument, 128 + the signal
+    number (130 SIGINT, 143 SIGTERM) when SIGINT/SIGTERM interrupted it (one line says so;
+    figures and JSON already written stay)."""
     opts = build_parser().parse_args(args)
+    signals = None
+    try:
+        from gpcleg_ros.nodes.common import ShutdownSignals
+
+        # Offline, no executor: both signals raise KeyboardInterrupt at once.
+        signals = ShutdownSignals().install()
+        return _analyze(opts)
+    except KeyboardInterrupt:
+        signum = signal.Signals(signals.signum if signals is not None and signals.signum
+                                else signal.SIGINT)
+        print(f"analyze: interrupted by {signum.name}", file=sys.stderr, flush=True)
+        return 128 + signum  # common.interrupted_exit_code
+    finally:
+        if signals is not None:
+            signals.uninstall()
+
+
+def _analyze(opts: argparse.Namespace) -> int:
+    """main's body."""
     from gpcleg_ros import analysis, report  # after argparse: --help stays fast
 
     try:

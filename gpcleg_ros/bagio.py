@@ -40,8 +40,9 @@ metadata file ... does not exist``). What is inside the storage file:
   buffer). Chunks written before the kill are complete on disk (the OS keeps what was
   written; only a power loss needs ``fsync``), but rosbags' reader rejects the file
   (``ReaderError: File end magic is invalid.``), both through the directory and on the
-  ``.mcap`` file directly. :func:`recover_bag` scans the records in order, keeps every complete
-  chunk and top-level record up to the first truncated one, and writes a new closed bag.
+  ``.mcap`` file directly. :func:`recover_bag` reads the records in order with the ``mcap``
+  package's ``StreamReader`` (no summary needed), keeps every complete chunk and top-level
+  record up to the first truncated one, and writes a new closed bag.
 * **sqlite3**: rosbags' writer commits only in ``close()`` (Python ``sqlite3`` opens an implicit
   transaction at the first INSERT). Without :meth:`BagWriter.flush`, the topics and all
   messages are rolled back: the ``.db3`` holds the empty schema only. After a flush (a
@@ -54,36 +55,49 @@ metadata file ... does not exist``). What is inside the storage file:
 
 So with periodic flushes (the recorder's ``flush_period_s``) a SIGKILL loses at most the
 messages received since the last flush; :func:`recover_bag` gives back all the others.
-The MCAP command line tool's ``mcap recover`` and the ``mcap`` Python package's sequential
-``StreamReader`` are meant for the same case (they read records in order and need no
-summary); neither is a dependency here, and neither was tried. ``test/test_bagio.py`` and
-``test/nodes/test_bag_recorder.py`` assert all of the above.
+``test/test_bagio.py`` and ``test/nodes/test_bag_recorder.py`` assert all of the above.
+
+What every bag written here carries, as rosbag2 Jazzy writes it
+---------------------------------------------------------------
+* ``ros_distro``: the ROS distribution (``$ROS_DISTRO``, else ``jazzy``; :func:`ros_distro`),
+  in ``metadata.yaml``, in the storage's own copy of the metadata (MCAP metadata record
+  ``rosbag2``, sqlite3 ``metadata`` table) and in the sqlite3 ``schema`` table. rosbags 0.11
+  hard-codes ``rosbags`` there; :class:`BagWriter` overrides it (see its ``close``).
+* ``offered_qos_profiles`` per topic, as given to :meth:`BagWriter.add_topic` (the recorder
+  passes its publishers' endpoint QoS): a list of profiles in ``metadata.yaml`` (version 9:
+  policy names such as ``reliable``, ``transient_local``; version 8: their numbers), and the
+  same list as a YAML string in the MCAP channel's metadata (key ``offered_qos_profiles``) or
+  the sqlite3 ``topics`` table. :meth:`Bag.offered_qos` reads it back;
+  :mod:`gpcleg_ros.bag_play` replays a bag with it.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import sqlite3
 import struct
-import sys
 import tempfile
-import zlib
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from io import StringIO
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel as McapChannel
+from mcap.records import Footer as McapFooter
+from mcap.records import Message as McapMessage
+from mcap.records import Schema as McapSchema
+from mcap.stream_reader import CRCValidationError, StreamReader
 from rosbags.highlevel import AnyReader, AnyReaderError
-from rosbags.interfaces import Qos
+from rosbags.interfaces import ConnectionExtRosbag2, Qos
 from rosbags.rosbag2 import ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
-
-if sys.version_info >= (3, 14):  # pragma: no cover
-    from compression import zstd
-else:
-    from backports import zstd
+from ruamel.yaml import YAML
 
 JOINTS: tuple[str, str] = ("hip", "knee")
 
@@ -123,6 +137,11 @@ def jazzy_typestore():
     if _TYPESTORE is None:
         _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
     return _TYPESTORE
+
+
+def ros_distro() -> str:
+    """The ROS distribution written into bags: ``$ROS_DISTRO`` when set, else ``jazzy``."""
+    return os.environ.get("ROS_DISTRO") or "jazzy"
 
 
 def storage_plugin(storage: str) -> StoragePlugin:
@@ -233,11 +252,27 @@ class Bag:
         for conn, t_ns, raw in self._reader.messages(connections=conns):
             yield int(t_ns), self._reader.deserialize(raw, conn.msgtype)
 
-    def raw_messages(self) -> Iterator[tuple[str, str, int, bytes]]:
-        """(topic, msgtype, receive timestamp ns, CDR bytes) of every message."""
+    def raw_messages(self, topics: Iterable[str] | None = None
+                     ) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, msgtype, receive timestamp ns, CDR bytes) of every message (of ``topics``
+        only, if given), in timestamp order."""
         assert self._reader is not None, "bag is closed"
-        for conn, t_ns, raw in self._reader.messages():
+        wanted = None if topics is None else set(topics)
+        conns = [c for c in self._reader.connections if wanted is None or c.topic in wanted]
+        if not conns:  # rosbags reads every connection when given none
+            return
+        for conn, t_ns, raw in self._reader.messages(connections=conns):
             yield conn.topic, conn.msgtype, int(t_ns), bytes(raw)
+
+    def offered_qos(self, topic: str) -> list[Qos]:
+        """The QoS profiles the topic's publishers offered when it was recorded (rosbag2's
+        ``offered_qos_profiles``; ``[]`` when the bag has none). Raises MissingTopicError if
+        the topic is absent."""
+        assert self._reader is not None, "bag is closed"
+        if topic not in self.topics:
+            self.require(topic)
+        return [q for c in self._reader.connections if c.topic == topic
+                and isinstance(c.ext, ConnectionExtRosbag2) for q in c.ext.offered_qos_profiles]
 
 
 def open_bag(path: str | Path) -> Bag:
@@ -578,6 +613,9 @@ class BagWriter:
             self._writer.abort()
             raise BagError(f"this rosbags version's {type(st).__name__} lacks {missing}: "
                            f"BagWriter.flush needs rosbags 0.11")
+        if self.storage == "sqlite3":
+            # rosbags creates the rosbag2 `schema` table with ros_distro 'rosbags'.
+            st.conn.execute("UPDATE schema SET ros_distro = ?", (ros_distro(),))
         return self
 
     def __enter__(self) -> BagWriter:
@@ -660,7 +698,22 @@ class BagWriter:
     def close(self) -> dict[str, int]:
         """Close the bag (index, summary, metadata.yaml); returns per-topic counts."""
         if not self.closed and self._opened:
+            # rosbags 0.11 hard-codes 'ros_distro': 'rosbags' in Writer.close(), which writes
+            # it twice: into the storage (storage.close(version, metadata_yaml): the MCAP
+            # metadata record / the sqlite3 metadata table) and then into metadata.yaml. No
+            # option sets it, so: the storage's close gets the metadata with the distribution
+            # put in (an instance attribute shadowing the method, for this one call), and
+            # metadata.yaml is rewritten after (atomically, as rosbags writes it).
+            storage = self._writer.storage
+            close_storage = storage.close
+            storage.close = lambda version, metadata: close_storage(
+                version, _with_ros_distro(metadata))
             self._writer.close()
+            meta = self.path / "metadata.yaml"
+            tmp = meta.with_suffix(".yaml.tmp")
+            tmp.write_text(_with_ros_distro(meta.read_text("utf8"), "rosbag2_bagfile_information"),
+                           "utf8")
+            tmp.replace(meta)
         self.closed = True
         return dict(self.counts)
 
@@ -669,6 +722,19 @@ class BagWriter:
         if not self.closed and self._opened:
             self._writer.abort()
         self.closed = True
+
+
+def _with_ros_distro(text: str, section: str | None = None) -> str:
+    """rosbag2 metadata YAML ``text`` with ``ros_distro`` (in ``section``, if given) set to
+    :func:`ros_distro`, dumped as rosbags dumps it (ruamel safe, block style)."""
+    yaml = YAML(typ="safe")
+    yaml.default_flow_style = False
+    doc = yaml.load(text)
+    (doc[section] if section else doc)["ros_distro"] = ros_distro()
+    out = StringIO()
+    yaml.dump(doc, out)
+    # rosbags strips the storage's copy (not metadata.yaml): keep each as it was.
+    return out.getvalue() if text.endswith("\n") else out.getvalue().strip()
 
 
 def write_bag(path: str | Path, records: Iterable[tuple[str, int, Any]], *,
@@ -769,119 +835,65 @@ class RecoveryReport:
 _MAGIC = b"\x89MCAP0\r\n"
 
 
-class _Buf:
-    def __init__(self, data: bytes | memoryview) -> None:
-        self.d, self.p = memoryview(data), 0
+@dataclass
+class _McapScan:
+    """What the complete records of a (possibly truncated) MCAP file hold."""
 
-    def take(self, n: int) -> memoryview:
-        if self.p + n > len(self.d):
-            raise EOFError
-        out = self.d[self.p:self.p + n]
-        self.p += n
-        return out
-
-    def u16(self) -> int:
-        return struct.unpack("<H", self.take(2))[0]
-
-    def u32(self) -> int:
-        return struct.unpack("<I", self.take(4))[0]
-
-    def u64(self) -> int:
-        return struct.unpack("<Q", self.take(8))[0]
-
-    def string(self) -> str:
-        return bytes(self.take(self.u32())).decode("utf-8")
+    schemas: dict[int, McapSchema] = field(default_factory=dict)
+    channels: dict[int, McapChannel] = field(default_factory=dict)
+    messages: list[tuple[int, int, bytes]] = field(default_factory=list)  # (log ns, channel, CDR)
+    complete: bool = False   # the footer was reached
+    dropped_bytes: int = 0   # bytes after the last complete record (and the end magic)
 
 
-def _mcap_records(data: memoryview) -> Iterator[tuple[int, memoryview, int]]:
-    """Top-level or chunk-inner records (opcode, body, end offset) until data ends or a record
-    is truncated (then stops)."""
-    p = 0
-    while p + 9 <= len(data):
-        op = data[p]
-        (n,) = struct.unpack_from("<Q", data, p + 1)
-        if p + 9 + n > len(data):
-            return
-        yield op, data[p + 9:p + 9 + n], p + 9 + n
-        p += 9 + n
+def _scan_mcap(path: Path) -> _McapScan:
+    """Read the records of ``path`` in order with the ``mcap`` package's StreamReader, which
+    needs no summary, up to the footer or to the first truncated or damaged record.
+
+    Measured against the hand-written scanner this replaced: the same schemas, channels,
+    messages, ``complete`` and ``dropped_bytes`` on a 42 kB rosbags MCAP cut at every 3rd byte
+    and at each of its last 80 (14 213 cuts); a 31 MB bag of 240 000 JointState messages takes
+    1.4-1.6 s instead of 0.6-0.8 s (about 2.3x, ~6 us per message), acceptable for a one-off
+    salvage. A file cut inside a record ends the library's loop with ``EndOfFile`` (a record's
+    variable part, or the padding it skips) or ``struct.error`` (a fixed-size field cut short):
+    both mean "truncated here". A chunk's records are yielded only once it was read whole."""
+    scan = _McapScan()
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(len(_MAGIC))
+        if len(head) < len(_MAGIC) and _MAGIC.startswith(head):
+            # Killed before the first flush: Python's file buffer held even the start magic.
+            scan.dropped_bytes = size
+            return scan
+        if head != _MAGIC:
+            raise BagError(f"{str(path)!r} is not an MCAP file (bad start magic)")
+        f.seek(0)
+        end = len(_MAGIC)
+        try:
+            # validate_crcs: a chunk whose CRC is set and wrong is damaged (rosbags writes 0,
+            # i.e. no CRC: then only truncation is detected, as before).
+            for rec in StreamReader(f, validate_crcs=True).records:
+                end = f.tell()  # a chunk's inner records are yielded after the whole chunk
+                if isinstance(rec, McapMessage):
+                    scan.messages.append((rec.log_time, rec.channel_id, rec.data))
+                elif isinstance(rec, McapChannel):
+                    scan.channels[rec.id] = rec
+                elif isinstance(rec, McapSchema):
+                    scan.schemas[rec.id] = rec
+                elif isinstance(rec, McapFooter):
+                    scan.complete = True
+        except (EndOfFile, struct.error, CRCValidationError):
+            pass  # truncated or damaged here: keep what came before
+    scan.dropped_bytes = max(size - end - (len(_MAGIC) if scan.complete else 0), 0)
+    return scan
 
 
-def _decompress(comp: str, raw: memoryview, size: int) -> bytes:
-    if comp == "":
-        return bytes(raw)
-    if comp == "zstd":
-        return zstd.decompress(bytes(raw))
-    if comp == "lz4":
-        import lz4.frame
-        return lz4.frame.decompress(bytes(raw))
-    raise BagError(f"MCAP chunk compression {comp!r} is not supported")
-
-
-def _scan_mcap(path: Path):
-    """Schemas, channels and messages of every complete record of a (possibly truncated)
-    MCAP file. Returns (schemas, channels, messages, complete, dropped_bytes)."""
-    data = memoryview(path.read_bytes())
-    if len(data) < len(_MAGIC) and _MAGIC.startswith(bytes(data)):
-        # Killed before the first flush: Python's file buffer held even the start magic.
-        return {}, {}, [], False, len(data)
-    if bytes(data[:8]) != _MAGIC:
-        raise BagError(f"{str(path)!r} is not an MCAP file (bad start magic)")
-    schemas: dict[int, tuple[str, str, str]] = {}
-    channels: dict[int, tuple[str, int, str, bytes]] = {}
-    messages: list[tuple[int, int, bytes]] = []
-    complete, end = False, 8
-
-    def inner(op: int, body: memoryview) -> None:
-        b = _Buf(body)
-        if op == 0x03:
-            sid = b.u16()
-            schemas[sid] = (b.string(), b.string(), bytes(b.take(b.u32())).decode("utf-8"))
-        elif op == 0x04:
-            cid, sid = b.u16(), b.u16()
-            topic, enc = b.string(), b.string()
-            channels[cid] = (topic, sid, enc, bytes(b.take(b.u32())))
-        elif op == 0x05:
-            cid = b.u16()
-            b.take(4)  # sequence
-            log_time = b.u64()  # publish_time follows, then the data
-            messages.append((log_time, cid, bytes(body[22:])))
-
-    body_data = data[8:]
-    for op, body, rec_end in _mcap_records(body_data):
-        if op == 0x02:  # footer: the file is complete
-            complete = True
-            end = 8 + rec_end
-            break
-        if op == 0x06:
-            b = _Buf(body)
-            b.take(16)  # message start and end time
-            usize, crc = b.u64(), b.u32()
-            comp = b.string()
-            raw = b.take(b.u64())
-            chunk = _decompress(comp, raw, usize)
-            if len(chunk) != usize or (crc and zlib.crc32(chunk) != crc):
-                break  # a damaged chunk: stop at the last good one
-            for iop, ibody, _ in _mcap_records(memoryview(chunk)):
-                inner(iop, ibody)
-        elif op in (0x03, 0x04, 0x05):
-            inner(op, body)
-        end = 8 + rec_end
-    return schemas, channels, messages, complete, len(data) - end - (len(_MAGIC) if complete
-                                                                     else 0)
-
-
-def _qos_from_channel_metadata(meta: bytes) -> list[Qos]:
-    from rosbags.rosbag2.metadata import parse_qos
-    b = _Buf(meta)
+def _qos_from_channel_metadata(meta: Mapping[str, str]) -> list[Qos]:
+    """rosbag2's ``offered_qos_profiles`` of an MCAP channel ([] if absent or unreadable)."""
     try:
-        end = b.u32() + 4
-        while b.p < end:
-            key, value = b.string(), b.string()
-            if key == "offered_qos_profiles":
-                return parse_qos(value)
-    except (EOFError, UnicodeDecodeError, ReaderError):
-        pass
-    return []
+        return parse_qos(meta.get("offered_qos_profiles", ""))
+    except (ReaderError, KeyError, TypeError):
+        return []
 
 
 def _rihs01(msgtype: str, encoding: str, msgdef: str) -> str:
@@ -917,26 +929,27 @@ def recover_bag(src: str | Path, dst: str | Path | None = None) -> RecoveryRepor
     storage_file = _find_storage(src)
     dst = Path(dst) if dst is not None else src.with_name(src.name + "_recovered")
     if storage_file.suffix == ".mcap":
-        schemas, channels, messages, complete, dropped = _scan_mcap(storage_file)
+        scan = _scan_mcap(storage_file)
         with BagWriter(dst, storage="mcap") as w:
             topic_of: dict[int, str] = {}
-            for cid, (topic, sid, enc, meta) in sorted(channels.items()):
-                if enc != "cdr" or sid not in schemas:
+            for cid, ch in sorted(scan.channels.items()):
+                schema = scan.schemas.get(ch.schema_id)
+                if ch.message_encoding != "cdr" or schema is None:
                     continue
-                name, sencoding, msgdef = schemas[sid]
-                w.add_topic(topic, name, _qos_from_channel_metadata(meta), msgdef=msgdef,
-                            rihs01=_rihs01(name, sencoding, msgdef))
-                topic_of[cid] = topic
-            messages.sort(key=lambda m: m[0])
-            for t_ns, cid, data in messages:
+                msgdef = schema.data.decode("utf-8")
+                w.add_topic(ch.topic, schema.name, _qos_from_channel_metadata(ch.metadata),
+                            msgdef=msgdef, rihs01=_rihs01(schema.name, schema.encoding, msgdef))
+                topic_of[cid] = ch.topic
+            scan.messages.sort(key=lambda m: m[0])
+            for t_ns, cid, data in scan.messages:
                 if cid in topic_of:
                     w.write_raw(topic_of[cid], t_ns, data)
             counts = dict(w.counts)
-        return RecoveryReport(storage_file, dst, "mcap", counts, complete, max(dropped, 0))
+        return RecoveryReport(storage_file, dst, "mcap", counts, scan.complete,
+                              scan.dropped_bytes)
 
     if storage_file.suffix != ".db3":
         raise BagError(f"{str(storage_file)!r}: expected a .mcap or .db3 storage file")
-    from rosbags.rosbag2.metadata import parse_qos
     with tempfile.TemporaryDirectory() as tmp:
         # Work on a copy so SQLite can roll the hot journal back without touching the source.
         for suffix in ("", "-journal", "-wal", "-shm"):

@@ -22,6 +22,7 @@ import json
 import os
 import shlex
 import shutil
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -95,15 +96,22 @@ class Phase:
         return node
 
     def spin(self, future: Any, progress: Callable[[], str], timeout_s: float) -> None:
-        """Spin every node until ``future`` completes, printing progress once a second."""
+        """Spin every node until ``future`` completes, printing progress once a second.
+        KeyboardInterrupt, between two callbacks, once SIGINT/SIGTERM asked to stop (the
+        process's common.ShutdownSignals, installed by main)."""
         from rclpy.experimental import EventsExecutor
 
+        from gpcleg_ros.nodes.common import ShutdownSignals
+
+        signals = ShutdownSignals.current()
         self.executor = EventsExecutor(context=self.context)
         for n in self.nodes:
             self.executor.add_node(n)
         t0 = time.monotonic()
         last = 0.0
         while not future.done():
+            if signals is not None and signals.stop.done():
+                raise KeyboardInterrupt
             self.executor.spin_once(timeout_sec=0.05)
             now = time.monotonic()
             if now - last >= 1.0:
@@ -249,7 +257,14 @@ def identification_figures(ident: Any, out: Path) -> dict[str, Path]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Console entry point (see the module docstring)."""
+    """Console entry point (see the module docstring).
+
+    Exit codes: 0 done; 2 a bad argument or config, or an earlier run in the way; 4 the
+    identification refused its data; 128 + the signal number (130 SIGINT, 143 SIGTERM) when
+    SIGINT/SIGTERM interrupted the run: it stops between two callbacks, closes the phase's
+    nodes and prints one line naming the signal and what is left in the output directory
+    (the bag of an interrupted run is not closed: gpcleg_ros.bagio.recover_bag reads it). A
+    repeated signal, from 0.5 s after the first, ends the process at once."""
     parser = argparse.ArgumentParser(prog="experiment", description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=None,
                         help="output directory (default: bags/experiment_<config> in the current directory)")
@@ -262,6 +277,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--discoverable", action="store_true",
                         help="let other ROS processes see this run's traffic")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    signals = None
+    where: dict[str, Any] = {"step": "start-up", "out": None}
+    try:
+        from gpcleg_ros.nodes.common import ShutdownSignals
+
+        signals = ShutdownSignals().install()
+        return _study(args, argv, signals, where)
+    except KeyboardInterrupt:
+        signum = signal.Signals(signals.signum if signals is not None and signals.signum
+                                else signal.SIGINT)
+        left = f"; partial output in {where['out']}" if where["out"] is not None else ""
+        print(f"experiment: interrupted by {signum.name} during {where['step']}{left}",
+              file=sys.stderr, flush=True)
+        return 128 + signum  # common.interrupted_exit_code
+    finally:
+        if signals is not None:
+            signals.uninstall()
+
+
+def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
+           where: dict[str, Any]) -> int:
+    """main's body: the five steps. ``where`` tells main the step and output directory."""
+    def phase(step: str, run: Callable[..., Any], *run_args: Any) -> Any:
+        # A lockstep phase: executor callbacks run, so a signal only asks to stop (Phase.spin
+        # then stops between two callbacks); checked again once the phase is closed.
+        where["step"] = step
+        with signals.deferred():
+            result = run(*run_args)
+        if signals.stop.done():
+            raise KeyboardInterrupt
+        return result
+
     if not args.discoverable:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
 
@@ -287,6 +334,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for p in earlier:
         shutil.rmtree(p) if p.is_dir() else p.unlink()
     out.mkdir(parents=True, exist_ok=True)
+    where["out"] = out
     rate_hz = float(node_parameters(config, "leg_plant").get("rate_hz", 100.0))
     stride = float(node_parameters(config, "gait_reference").get("stride_time_s", DEFAULT_STRIDE_TIME_S))
     duration = args.strides * stride
@@ -295,7 +343,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"gpcleg_ros experiment: config {config} ({rate_hz:g} Hz), output {out}", flush=True)
 
     print("1/5 identification experiment (lockstep)", flush=True)
-    ident = identify_phase(config, out, rate_hz)
+    ident = phase("1/5 identification", identify_phase, config, out, rate_hz)
     if not ident.done.result():
         print(f"error: {ident.error}", file=sys.stderr)
         return 4
@@ -306,13 +354,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     for i, kind in enumerate(("gpc", "pid")):
         print(f"{2 + i}/5 {'GPC+I' if kind == 'gpc' else 'PID'} run, {args.strides:g} strides "
               f"({duration:.2f} s simulated)", flush=True)
-        bags[kind] = control_phase(kind, config, model_file, out, duration)
+        bags[kind] = phase(f"{2 + i}/5 {kind} run", control_phase, kind, config, model_file,
+                           out, duration)
 
+    where["step"] = "4/5 analysis"
     print("4/5 offline analysis of the bags", flush=True)
     runs = {kind: analysis.analyze_bag(bag, rmse_from_s=stride, stride_time_s=stride)
             for kind, bag in bags.items()}
     print(analysis.format_table(runs), flush=True)
 
+    where["step"] = "5/5 report"
     print("5/5 report", flush=True)
     figs = report.run_figures(runs, out)
     figs.update(identification_figures(ident, out))

@@ -247,3 +247,103 @@ def test_flush_chunks_are_readable_after_close(tmp_path):
                     w.flush()
         with AnyReader([path]) as r:
             assert r.message_count == 30
+
+
+def _latched_qos():
+    from rosbags.interfaces import (
+        Qos,
+        QosDurability,
+        QosHistory,
+        QosLiveliness,
+        QosReliability,
+        QosTime,
+    )
+
+    inf = QosTime(9223372036, 854775807)
+    return Qos(QosHistory.UNKNOWN, 0, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+
+
+@pytest.mark.parametrize("storage", STORAGES)
+@pytest.mark.parametrize("version", [8, 9])
+@pytest.mark.parametrize("distro", [None, "rolling"])
+def test_every_bag_names_the_ros_distribution(tmp_path, monkeypatch, storage, version, distro):
+    """ros_distro as rosbag2 writes it ($ROS_DISTRO, else jazzy; rosbags alone writes
+    'rosbags'): in metadata.yaml, in the storage's copy of the metadata and, sqlite3, in the
+    schema table."""
+    import sqlite3
+
+    import yaml
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    if distro is None:
+        monkeypatch.delenv("ROS_DISTRO", raising=False)
+    else:
+        monkeypatch.setenv("ROS_DISTRO", distro)
+    want = distro or "jazzy"
+    path = tmp_path / "b"
+    bagio.write_bag(path, _records(3), storage=storage, version=version)
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())
+    assert meta["rosbag2_bagfile_information"]["ros_distro"] == want
+    assert meta["rosbag2_bagfile_information"]["version"] == version
+    with Reader(path) as r:
+        assert r.ros_distro == want and r.message_count == len(_records(3))
+    if storage == "mcap":
+        with (path / "b.mcap").open("rb") as f:
+            (stored,) = [m for m in make_reader(f).iter_metadata() if m.name == "rosbag2"]
+        assert yaml.safe_load(stored.metadata["serialized_metadata"])["ros_distro"] == want
+    else:
+        con = sqlite3.connect(path / "b.db3")
+        try:
+            assert con.execute("SELECT ros_distro FROM schema").fetchall() == [(want,)]
+            (text,) = con.execute("SELECT metadata FROM metadata").fetchone()
+        finally:
+            con.close()
+        assert yaml.safe_load(text)["ros_distro"] == want
+
+
+@pytest.mark.parametrize("version", [8, 9])
+def test_offered_qos_is_written_as_rosbag2_does_and_survives_recovery(tmp_path, version):
+    """offered_qos_profiles: a list in metadata.yaml (v9 names, v8 numbers), a YAML string in
+    the MCAP channel metadata; read back by Bag.offered_qos and kept by recover_bag."""
+    import yaml
+    from mcap.reader import make_reader
+
+    qos = _latched_qos()
+    path = tmp_path / "b"
+    with bagio.BagWriter(path, version=version, chunk_size_bytes=4096) as w:
+        w.add_topic("/gait_reference", "trajectory_msgs/msg/JointTrajectory", [qos])
+        w.add_topic("/joint_states", "sensor_msgs/msg/JointState")
+        for k in range(300):
+            t = T0 + k * DT
+            w.write("/joint_states", t, bagio.make_joint_state(t, ["hip", "knee"], [k, k]))
+            if k % 10 == 0:
+                w.write("/gait_reference", t, bagio.make_joint_trajectory(
+                    t, ["hip", "knee"], [0], np.zeros((1, 2))))
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+               for t in meta["topics_with_message_count"]}
+    ref = yaml.safe_load(offered["/gait_reference"]) if version == 8 else offered["/gait_reference"]
+    assert len(ref) == 1
+    names = {"reliability": "reliable", "durability": "transient_local", "history": "unknown",
+             "liveliness": "automatic"}
+    numbers = {"reliability": 1, "durability": 1, "history": 3, "liveliness": 1}
+    assert {k: ref[0][k] for k in names} == (names if version == 9 else numbers)
+    assert ref[0]["deadline"] == {"sec": 9223372036, "nsec": 854775807}
+    assert offered["/joint_states"] in ([], "")
+    with (path / "b.mcap").open("rb") as f:
+        channels = {c.topic: c.metadata["offered_qos_profiles"]
+                    for c in make_reader(f).get_summary().channels.values()}
+    assert yaml.safe_load(channels["/gait_reference"]) == ref
+    with bagio.open_bag(path) as bag:
+        assert bag.offered_qos("/gait_reference") == [qos]
+        assert bag.offered_qos("/joint_states") == []
+    # A killed writer's file (cut in its middle): the recovered bag keeps the QoS.
+    data = (path / "b.mcap").read_bytes()
+    (tmp_path / "cut").mkdir()
+    (tmp_path / "cut" / "cut.mcap").write_bytes(data[: len(data) // 2])
+    rep = bagio.recover_bag(tmp_path / "cut")
+    assert not rep.complete and 0 < rep.total
+    with bagio.open_bag(rep.output) as bag:
+        assert bag.offered_qos("/gait_reference") == [qos]

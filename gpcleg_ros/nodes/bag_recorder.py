@@ -39,17 +39,32 @@ publisher appears that the subscription cannot match (best effort against a reli
 subscription, volatile against a transient-local one), the subscription is recreated to match
 it, and a warning says so.
 
+Start-up: the subscriptions are made first, before the rest of the start (the
+parameters-file check, 0.1 s; 2.6 s when it imported every node module) and before the bag
+is created, so a message published meanwhile waits in the subscription's
+queue (``queue_depth`` messages per topic) and is recorded: the bag starts with the first
+message each publisher sent after the recorder's subscription matched it.
+
+Offered QoS (what ``ros2 bag play`` republishes with): a topic enters the bag at its first
+message, or at the first discovery that sees a publisher of it (other than this node), or at
+``close``; it is written with the QoS profile of every publisher on the graph at that moment
+(``get_publishers_info_by_topic``: ``TopicEndpointInfo.qos_profile``), as rosbag2's recorder
+does. Fast DDS reports history ``unknown`` and depth 0 for every endpoint (the DDS discovery
+data has no history policy), so those two are recorded as rosbag2 records them; reliability,
+durability, deadline, lifespan and liveliness are the publishers' own.
+
 Stopping: SIGINT or SIGTERM (handlers installed by ``main``) stop the loop, take the messages
 already delivered to the subscriptions, close the bag (index, summary, ``metadata.yaml``) and
-print the count per topic. After SIGKILL the bag has no ``metadata.yaml`` and no MCAP summary;
-what was flushed is salvaged by ``gpcleg_ros.bagio.recover_bag`` (see ``bagio``'s docstring):
-at most the last ``flush_period_s`` of messages is lost.
+print the count per topic; a signal during the start-up does the same once the start-up is
+done (the subscriptions may hold messages already). After SIGKILL the bag has no
+``metadata.yaml`` and no MCAP summary; what was flushed is salvaged by
+``gpcleg_ros.bagio.recover_bag`` (see ``bagio``'s docstring): at most the last
+``flush_period_s`` of messages is lost.
 """
 
 from __future__ import annotations
 
 import importlib
-import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -61,10 +76,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rosbags.interfaces import (
     Qos,
     QosDurability,
@@ -74,17 +86,19 @@ from rosbags.interfaces import (
     QosTime,
 )
 
-from gpcleg_ros.bagio import STANDARD_TOPIC_TYPES, STORAGES, BagError, BagWriter
+from gpcleg_ros.bagio import (
+    STANDARD_TOPIC_TYPES,
+    BagError,
+    BagWriter,
+    jazzy_typestore,
+)
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.base import GpclegNode
 from gpcleg_ros.nodes.guard import CallbackGuard
-
-DEFAULT_TOPICS: tuple[str, ...] = ("/joint_states", "/motor_states", "/gait_reference",
-                                   "/hip/command", "/knee/command", "/diagnostics")
-RELIABILITY_CHOICES = ("auto", "reliable", "best_effort")
-#: Every parameter BagRecorderNode declares (the parameters-file check knows them from here).
-PARAMETER_NAMES = ("topics", "topic_types", "output", "storage", "bag_version",
-                   "flush_period_s", "chunk_size_bytes", "fsync", "queue_depth", "reliability",
-                   "discovery_period_s", "status_period_s")
+from gpcleg_ros.nodes.bag_recorder_params import (  # noqa: F401  (the names: re-exported)
+    DEFAULT_QUEUE_DEPTH, DEFAULT_TOPICS, PARAMETER_NAMES, RELIABILITY_CHOICES,
+    bag_recorder_specs)
+from gpcleg_ros.parameters import ParameterError, declare
 
 #: The project's publisher QoS per standard topic (nodes/common.py): what to subscribe with
 #: before a publisher is seen (reliability and durability; the depth is ``queue_depth``).
@@ -111,14 +125,16 @@ def import_message_class(msgtype: str) -> Any:
 
 
 def _qos_time(d: Any) -> QosTime:
-    ns = int(d.nanoseconds)
-    if ns >= 2**62:  # rmw's infinite duration
-        return QosTime(2147483647, 4294967295)
-    return QosTime(*divmod(ns, 1_000_000_000))
+    # rosbag2 Jazzy writes the endpoint's rmw_time_t as is: the infinite duration reported for
+    # discovered endpoints (RMW_DURATION_INFINITE, 2**63 - 1 ns) becomes sec 9223372036,
+    # nsec 854775807.
+    return QosTime(*divmod(int(d.nanoseconds), 1_000_000_000))
 
 
 def to_bag_qos(profile: QoSProfile) -> Qos:
-    """An rclpy QoS profile as rosbags' ``Qos`` (for ``offered_qos_profiles``)."""
+    """An rclpy QoS profile (e.g. a publisher's ``TopicEndpointInfo.qos_profile``) as
+    rosbags' ``Qos`` for ``offered_qos_profiles``: every policy as given, durations split into
+    (sec, nsec) as rosbag2 Jazzy writes them."""
     return Qos(
         history=QosHistory(int(profile.history)),
         depth=int(profile.depth),
@@ -144,60 +160,30 @@ def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:
     return out
 
 
-class BagRecorderNode(Node):
+class BagRecorderNode(GpclegNode):
     """Records ``topics`` into a rosbag2 bag; call :meth:`close` to finish the bag."""
 
     def __init__(self, node_name: str = "bag_recorder", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
-        p = self.declare_parameter
-        self._topics = [str(t) for t in p("topics", list(DEFAULT_TOPICS)).value]
-        explicit = list(p("topic_types", Parameter.Type.STRING_ARRAY).value or [])
-        output = str(p("output", "").value)
-        storage = str(p("storage", "mcap").value)
-        version = int(p("bag_version", 9).value)
-        self._flush_period = float(p("flush_period_s", 0.5).value)
-        chunk = int(p("chunk_size_bytes", 262144).value)
-        fsync = bool(p("fsync", False).value)
-        self._depth = int(p("queue_depth", 1000).value)
-        self._reliability = str(p("reliability", "auto").value)
-        discovery = float(p("discovery_period_s", 0.5).value)
-        status = float(p("status_period_s", 1.0).value)
-        # A parameters-file key nothing uses, or no section of its own (ParameterFileError
-        # is a ValueError: main exits 2).
-        common.check_parameter_files(self, PARAMETER_NAMES, kwargs)
-
-        # Validate before creating anything on disk.
-        if not self._topics or any(not t.startswith("/") for t in self._topics):
-            raise ValueError(f"parameter topics={self._topics!r}: need a non-empty list of "
-                             f"absolute topic names")
-        if len(set(self._topics)) != len(self._topics):
-            raise ValueError(f"parameter topics={self._topics!r}: a topic is listed twice")
-        self._explicit = parse_topic_types([e for e in explicit if e])
-        if storage not in STORAGES:
-            raise ValueError(f"parameter storage={storage!r}: must be one of {sorted(STORAGES)}")
-        if version not in (8, 9):
-            raise ValueError(f"parameter bag_version={version}: must be 8 or 9")
-        for name, val in (("flush_period_s", self._flush_period), ("status_period_s", status)):
-            if not val >= 0.0:
-                raise ValueError(f"parameter {name}={val}: must be >= 0 s (0 disables)")
-        if not discovery > 0.0:
-            raise ValueError(f"parameter discovery_period_s={discovery}: must be > 0 s")
-        if chunk < 0:
-            raise ValueError(f"parameter chunk_size_bytes={chunk}: must be >= 0 (0 = 1 MiB)")
-        if self._depth < 1:
-            raise ValueError(f"parameter queue_depth={self._depth}: must be >= 1")
-        if self._reliability not in RELIABILITY_CHOICES:
-            raise ValueError(f"parameter reliability={self._reliability!r}: must be one of "
-                             f"{RELIABILITY_CHOICES}")
+        v = declare(self, bag_recorder_specs())  # ParameterError (a ValueError): exit 2
+        self._topics = list(v["topics"])
+        if any(not t.startswith("/") for t in self._topics):
+            raise ParameterError("topics", self._topics, "must be absolute topic names")
+        try:
+            self._explicit = parse_topic_types([e for e in v["topic_types"] if e])
+        except ValueError as exc:
+            raise ParameterError("topic_types", list(v["topic_types"]), str(exc)) from None
+        output, storage, version = v["output"], v["storage"], v["bag_version"]
+        self._flush_period = v["flush_period_s"]
+        chunk, fsync, self._depth = v["chunk_size_bytes"], v["fsync"], v["queue_depth"]
+        self._reliability = v["reliability"]
+        discovery, status = v["discovery_period_s"], v["status_period_s"]
         if not output:
             output = datetime.now(timezone.utc).strftime("rosbag2_%Y_%m_%d-%H_%M_%S")
-        try:
-            self.writer = BagWriter(output, storage=storage, version=version,
-                                    chunk_size_bytes=chunk, fsync=fsync).open()
-        except BagError as err:
-            raise ValueError(f"parameter output={output!r}: {err}") from None
         self.output = Path(output)
+        self.writer: BagWriter | None = None  # opened below, after the subscriptions
         self._subs: dict[str, tuple[Any, ReliabilityPolicy, DurabilityPolicy]] = {}
+        self._types: dict[str, str] = {}  # topic -> the type it is subscribed (and recorded) as
         self._waiting_logged: set[str] = set()
         self._flushed_total = 0
         self._closed = False
@@ -206,16 +192,39 @@ class BagRecorderNode(Node):
         self.guard = CallbackGuard(self)
         self._status_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10) \
             if status > 0.0 else None
-        self._discover()
-        # Housekeeping runs on the steady clock: with use_sim_time the sim clock may not have
-        # started (or may be paused), and a flush must still happen.
-        steady = Clock(clock_type=ClockType.STEADY_TIME)
-        wrap = self.guard.wrap
-        self.create_timer(discovery, wrap("discovery timer", self._discover), clock=steady)
-        if self._flush_period > 0.0:
-            self.create_timer(self._flush_period, wrap("flush timer", self.flush), clock=steady)
-        if status > 0.0:
-            self.create_timer(status, wrap("status timer", self._publish_status), clock=steady)
+        # Subscribe first: the parameters-file check and the bag's opening come after it.
+        # Subscribed before, the recorder misses nothing its publishers send meanwhile: the
+        # messages wait in the subscriptions' queues (queue_depth each) until the executor
+        # spins. (Subscribed after, a realtime recording lost its first ~2.5 s.)
+        try:
+            self._discover()
+            # A parameters-file key nothing uses, or no section of its own
+            # (ParameterFileError is a ValueError: main exits 2).
+            common.check_parameter_files(self, PARAMETER_NAMES, kwargs)
+            try:
+                self.writer = BagWriter(output, storage=storage, version=version,
+                                        chunk_size_bytes=chunk, fsync=fsync).open()
+            except BagError as err:
+                raise ValueError(f"parameter output={output!r}: {err}") from None
+            self._add_published_topics()
+            # Housekeeping runs on the steady clock: with use_sim_time the sim clock may not
+            # have started (or may be paused), and a flush must still happen.
+            steady = Clock(clock_type=ClockType.STEADY_TIME)
+            wrap = self.guard.wrap
+            self.create_timer(discovery, wrap("discovery timer", self._discover), clock=steady)
+            if self._flush_period > 0.0:
+                self.create_timer(self._flush_period, wrap("flush timer", self.flush),
+                                  clock=steady)
+            if status > 0.0:
+                self.create_timer(status, wrap("status timer", self._publish_status),
+                                  clock=steady)
+        except BaseException:  # refused, or a signal during start-up (main's KeyboardInterrupt)
+            for sub, _, _ in self._subs.values():
+                self.destroy_subscription(sub)
+            self._subs.clear()
+            if self.writer is not None:  # nothing recorded yet: leave a closed, empty bag
+                self.writer.close()
+            raise
         self.get_logger().info(f"recording {self._topics} to {self.output} ({storage})")
 
     # ------------------------------------------------------------------ subscriptions
@@ -270,13 +279,18 @@ class BagRecorderNode(Node):
             return DurabilityPolicy.TRANSIENT_LOCAL
         return DurabilityPolicy.VOLATILE
 
+    def _graph_publishers(self, topic: str) -> list[Any]:
+        """The topic's publishers on the graph (TopicEndpointInfo), but this node's own
+        status publisher on /diagnostics, which must not decide how to subscribe."""
+        return [p for p in self.get_publishers_info_by_topic(topic)
+                if p.node_name != self.get_name() or topic != "/diagnostics"]
+
     def _discover(self) -> None:
         if self._closed:
             return
         graph = {name: types for name, types in self.get_topic_names_and_types()}
         for topic in list(self._topics):
-            pubs = [p for p in self.get_publishers_info_by_topic(topic)
-                    if p.node_name != self.get_name() or topic != "/diagnostics"]
+            pubs = self._graph_publishers(topic)
             if topic in self._subs:
                 sub, rel, dur = self._subs[topic]
                 want_rel = self._reliability_for(topic, pubs)
@@ -290,7 +304,7 @@ class BagRecorderNode(Node):
                     self.destroy_subscription(sub)
                     del self._subs[topic]
                     # Volatile: a transient-local history was already received once.
-                    self._subscribe(topic, self.writer.topic_type(topic), pubs,
+                    self._subscribe(topic, self._types[topic], pubs,
                                     durability=DurabilityPolicy.VOLATILE)
                 continue
             msgtype = self._type_for(topic, graph)
@@ -303,14 +317,17 @@ class BagRecorderNode(Node):
                 self.get_logger().warning(f"topic {topic}: recording as {msgtype}, but the graph "
                                           f"has {graph[topic]}")
             self._subscribe(topic, msgtype, pubs)
+        self._add_published_topics()
 
     def _subscribe(self, topic: str, msgtype: str, pubs: list[Any],
                    durability: DurabilityPolicy | None = None) -> None:
         try:
             cls = import_message_class(msgtype)
-            if not self.writer.has_topic(topic):
-                self.writer.add_topic(topic, msgtype, [to_bag_qos(p.qos_profile) for p in pubs])
-        except (ValueError, BagError) as err:
+            # Checked now, added to the bag when it has a message or a publisher (_add_topic).
+            if msgtype not in jazzy_typestore().fielddefs:
+                raise ValueError(f"message type {msgtype!r} is not in the ROS 2 Jazzy "
+                                 f"typestore")
+        except ValueError as err:
             self.get_logger().error(f"topic {topic}: not recorded: {err}")
             self._topics.remove(topic)
             return
@@ -322,10 +339,29 @@ class BagRecorderNode(Node):
             cls, topic, self.guard.wrap(topic, lambda data, t=topic: self._on_message(t, data)),
             qos, raw=True)
         self._subs[topic] = (sub, rel, dur)
+        self._types[topic] = msgtype
+
+    def _add_topic(self, topic: str) -> None:
+        """Put ``topic`` into the bag with the QoS its publishers offer now (all of them,
+        this node's own /diagnostics publisher too: its messages are recorded as well)."""
+        assert self.writer is not None
+        offered = [to_bag_qos(p.qos_profile) for p in self.get_publishers_info_by_topic(topic)]
+        self.writer.add_topic(topic, self._types[topic], offered)
+
+    def _add_published_topics(self) -> None:
+        """Add the subscribed topics that have a publisher (besides this node) to the bag."""
+        if self.writer is None or self._closed:
+            return
+        for topic in self._subs:
+            if not self.writer.has_topic(topic) and self._graph_publishers(topic):
+                self._add_topic(topic)
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if not self._closed:
-            self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data)
+        if self._closed:
+            return
+        if not self.writer.has_topic(topic):  # its first message came before a discovery
+            self._add_topic(topic)
+        self.writer.write_raw(topic, self.get_clock().now().nanoseconds, data)
 
     # ------------------------------------------------------------------ flush, status, close
     def flush(self) -> int:
@@ -366,8 +402,12 @@ class BagRecorderNode(Node):
                 break
 
     def close(self) -> dict[str, int]:
-        """Close the bag (idempotent); returns the per-topic counts."""
+        """Close the bag (idempotent); returns the per-topic counts. A subscribed topic
+        that never had a message is in the bag too, with the publishers it has now (if any)."""
         if not self._closed:
+            for topic in self._subs:
+                if not self.writer.has_topic(topic):
+                    self._add_topic(topic)
             self._closed = True
             for sub, _, _ in self._subs.values():
                 self.destroy_subscription(sub)
@@ -382,41 +422,55 @@ def format_counts(output: Path, counts: dict[str, int]) -> str:
     return "\n".join(lines)
 
 
+#: After the stop request, take what was already delivered: until nothing came for
+#: DRAIN_IDLE_S, for at most DRAIN_MAX_S (a running graph keeps publishing, so the drain
+#: never goes idle then), so that the process exits well within a second of the signal.
+DRAIN_IDLE_S = 0.05
+DRAIN_MAX_S = 0.1
+
+
 def main(args: Sequence[str] | None = None) -> int:
-    """``ros2 run gpcleg_ros bag_recorder --ros-args -p output:=DIR ...``"""
+    """``ros2 run gpcleg_ros bag_recorder --ros-args -p output:=DIR ...``
+
+    SIGINT / SIGTERM (common.ShutdownSignals): stop spinning, take the messages already
+    delivered (``drain``, at most DRAIN_MAX_S), close the bag, print the counts, exit 0.
+    Exit code 2 on a refused parameter or parameters file."""
     bad_file = common.check_params_files_readable(list(sys.argv if args is None else args))
     if bad_file is not None:
         print(f"bag_recorder: error: {bad_file}", file=sys.stderr)
         return 2
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop: list[int] = []
-
-    def on_signal(signum: int, _frame: Any) -> None:
-        stop.append(signum)
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    signals = common.ShutdownSignals().install()
     node = executor = None
     rc = 0
     try:
+        common.init_rclpy(args)
+        # The recorder subscribes early in its constructor (see its start-up note): from there
+        # on a signal must be a stop request, so the bag is closed with what the subscriptions
+        # already hold, not an interruption that loses it (a repeated signal still ends it).
+        signals.interruptible = False
         node = BagRecorderNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-        node.drain(executor)
+        common.spin_until_shutdown(executor, signals=signals)
+        signals.announce(node)
+        node.drain(executor, idle_s=DRAIN_IDLE_S, max_s=DRAIN_MAX_S)
+    except KeyboardInterrupt:  # a signal during start-up
+        pass
     except ValueError as err:
         print(f"bag_recorder: error: {err}", file=sys.stderr)
         rc = 2
     finally:
-        if node is not None:
-            counts = node.close()
-            print(format_counts(node.output, counts), flush=True)
-            if executor is not None:
-                executor.remove_node(node)
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for s, h in previous.items():
-            signal.signal(s, h)
+        signals.interruptible = False
+        try:
+            if node is not None:
+                counts = node.close()
+                print(format_counts(node.output, counts), flush=True)
+                if executor is not None:
+                    executor.remove_node(node)
+                node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            signals.uninstall()
     return rc
 
 

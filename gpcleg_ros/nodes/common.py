@@ -23,9 +23,11 @@ fast path); on the wire they are ordinary messages of their types.
 from __future__ import annotations
 
 import argparse
+import atexit
 import functools
 import gc
 import os
+import signal
 import sys
 import threading
 import time
@@ -39,6 +41,7 @@ from rclpy.executors import (Executor, ExternalShutdownException, MultiThreadedE
                              SingleThreadedExecutor)
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 from rclpy.timer import Timer
 
@@ -96,11 +99,11 @@ def package_parameter_names() -> frozenset[str]:
     only what it uses (the plant both motors, a controller its joint's motor, gait_reference
     none), so a key there is an error only when no node knows it: this is that set."""
     from gpcleg_ros.core.leg import JOINTS
-    from gpcleg_ros.nodes.bag_recorder import PARAMETER_NAMES as BAG_RECORDER_PARAMETERS
+    from gpcleg_ros.nodes.bag_recorder_params import PARAMETER_NAMES as BAG_RECORDER_PARAMETERS
     from gpcleg_ros.nodes.controller_params import controller_common_specs, joint_spec
     from gpcleg_ros.nodes.gait_reference import gait_reference_specs
     from gpcleg_ros.nodes.gpc_controller import gpc_specs
-    from gpcleg_ros.nodes.identifier import identifier_specs
+    from gpcleg_ros.nodes.identifier_params import identifier_specs
     from gpcleg_ros.nodes.leg_plant_params import leg_plant_specs
     from gpcleg_ros.nodes.pid_controller import pid_specs
     specs = leg_plant_specs() + gait_reference_specs() + identifier_specs()
@@ -230,52 +233,270 @@ def set_realtime_priority(priority: int) -> None:
             "allows it (e.g. docker --cap-add SYS_NICE --ulimit rtprio=99)") from exc
 
 
-def spin_until_shutdown(executor, future: Future | None = None,
-                        context: Context | None = None) -> None:
-    """Spin until the context shuts down (SIGINT/SIGTERM) or ``future`` completes.
+#: Exit code of a tool whose run a signal interrupted when that is a failure (experiment,
+#: analyze): 128 + the signal number, the shell's convention (130 for SIGINT, 143 for SIGTERM).
+#: The node executables exit 0 on a signal: stopping them is their normal end.
+def interrupted_exit_code(signum: int | None) -> int:
+    """128 + ``signum`` (SIGINT when None)."""
+    return 128 + int(signum if signum is not None else signal.SIGINT)
 
-    Events and single executors: a loop of short ``spin_until_future_complete(timeout)``
-    (events) or ``spin_once`` (single) calls, not ``spin()``: in this rclpy (Jazzy)
-    ``EventsExecutor.spin()`` (and ``SingleThreadedExecutor.spin()`` without a timer) does not
-    return after the signal handler shuts the context down; the EventsExecutor then spins at
-    100 % CPU forever. The multi-threaded executor is the
-    opposite: its ``spin_once(timeout)`` (and so ``spin_until_future_complete``) waits out the
-    timeout whenever a callback group is busy (100 lockstep steps took 5-15 s), while its
-    ``spin()`` is fast and returns on shutdown: it runs in a thread, watched from here.
+
+#: A repeated SIGINT/SIGTERM ends the process at once (skipping the rest of the cleanup) only
+#: this long after the first: closer together they are one stop request delivered twice (a
+#: terminal's Ctrl-C reaches the whole foreground process group, and a launcher that
+#: received it forwards its own SIGINT to each child).
+REPEAT_SIGNAL_S = 0.5
+
+
+_freeze_registered = False
+
+
+def freeze_gc_at_exit() -> None:
+    """Register ``gc.freeze`` to run at the interpreter's exit (once per process): the exit's
+    final collection then skips every object left, which a process that ran for a while has
+    many of (measured: the exit after ``main`` returned took 0.6-1.2 s in bag_recorder and
+    0.4-0.7 s in the experiment, 0.15-0.2 s with this). Nothing else changes: atexit
+    handlers run when the process ends anyway, and ``rclpy.try_shutdown`` and the nodes'
+    cleanup have run before."""
+    global _freeze_registered
+    if not _freeze_registered:
+        _freeze_registered = True
+        atexit.register(gc.freeze)
+
+
+class ShutdownSignals:
+    """SIGINT and SIGTERM of one process as a stop request: every executable uses this.
+
+    Why not rclpy's own handler (``rclpy.init`` installs it unless told
+    ``signal_handler_options=SignalHandlerOptions.NO``): it shuts the context down from its
+    signal thread while a callback may be running and before the nodes' cleanup, and it chains
+    to Python's handler, which raises KeyboardInterrupt in whichever callback runs next. The
+    callback then fails to publish or log on the dead context (or is interrupted mid-way) and
+    the EventsExecutor logs ``[FATAL] Exception in '...' callback`` with a traceback, and
+    everything logged afterwards fails with "publisher's context is invalid".
+
+    Here, with rclpy's handler off:
+
+    * ``install`` sets a Python handler for both signals and ``signal.set_wakeup_fd`` on a
+      pipe read by a small watcher thread. A Python handler runs only when the main thread
+      executes bytecode, which it does not while an executor waits in C++; the signal's byte
+      on the pipe wakes the watcher, which completes :attr:`stop` (result: the signal
+      number). A Future completed from another thread wakes ``spin_until_future_complete``
+      at once: the EventsExecutor's (its done callback stops the executor's event queue,
+      thread-safe) and the SingleThreadedExecutor's (a guard condition); the multi-threaded
+      loop of :func:`spin_until_shutdown` polls it. The spin returns between two callbacks,
+      the nodes finish, are destroyed on a valid context, and the context is shut down last.
+      Otherwise the watcher sleeps in ``read``: nothing wakes it, nor the executor, during a
+      run.
+    * The Python handler itself (main thread) raises KeyboardInterrupt while
+      :attr:`interruptible` (start-up before the spin; the offline tools), as Python's default
+      does, once at most, and nothing else; it must be False whenever executor callbacks can
+      run (while spinning and cleaning up; :meth:`deferred`).
+    * A repeated signal, REPEAT_SIGNAL_S or more after the first, ends the process at once
+      with ``os._exit(128 + signum)`` and a line on stderr (a cleanup that hangs).
+
+    ``install`` works in the main thread only (Python's rule for signal handlers); elsewhere
+    it does nothing and :attr:`stop` completes only if the caller completes it. ``uninstall``
+    restores the previous handlers and wakeup fd. Also a context manager.
+    """
+
+    _current: ShutdownSignals | None = None
+
+    def __init__(self, signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM),
+                 interruptible: bool = True) -> None:
+        #: Completed with the signal number by the first signal.
+        self.stop: Future = Future()
+        #: The first signal's number, None before it.
+        self.signum: int | None = None
+        #: The main thread's handler raises KeyboardInterrupt (see the class docstring).
+        self.interruptible = interruptible
+        self._signals = tuple(int(s) for s in signals)
+        self._previous: dict[int, Any] = {}
+        self._previous_wakeup = -1
+        self._fds: tuple[int, int] | None = None
+        self._thread: threading.Thread | None = None
+        self._first_s: float | None = None
+        self._raised = False
+        self._lock = threading.Lock()
+
+    @classmethod
+    def current(cls) -> ShutdownSignals | None:
+        """The installed instance of this process, if any (for loops that spin on their own)."""
+        return cls._current
+
+    @property
+    def installed(self) -> bool:
+        return self._fds is not None
+
+    def install(self) -> ShutdownSignals:
+        if self._fds is not None or threading.current_thread() is not threading.main_thread():
+            return self
+        r, w = os.pipe()
+        os.set_blocking(w, False)  # set_wakeup_fd requires it: a signal never blocks on it
+        try:
+            self._previous_wakeup = signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+            for s in self._signals:
+                self._previous[s] = signal.signal(s, self._handler)
+        except BaseException:
+            for s, h in self._previous.items():
+                signal.signal(s, h)
+            self._previous.clear()
+            signal.set_wakeup_fd(self._previous_wakeup)
+            os.close(r)
+            os.close(w)
+            raise
+        self._fds = (r, w)
+        self._thread = threading.Thread(target=self._watch, args=(r,), name="signal watcher",
+                                        daemon=True)
+        self._thread.start()
+        ShutdownSignals._current = self
+        freeze_gc_at_exit()  # the signal-to-exit time includes the interpreter's exit
+        return self
+
+    def uninstall(self) -> None:
+        if self._fds is None:
+            return
+        for s, h in self._previous.items():
+            signal.signal(s, h)
+        self._previous.clear()
+        signal.set_wakeup_fd(self._previous_wakeup)
+        r, w = self._fds
+        self._fds = None
+        os.close(w)  # end of file for the watcher
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+        os.close(r)
+        if ShutdownSignals._current is self:
+            ShutdownSignals._current = None
+
+    def __enter__(self) -> ShutdownSignals:
+        return self.install()
+
+    def __exit__(self, *_exc: object) -> None:
+        self.uninstall()
+
+    def announce(self, node: Node) -> None:
+        """Once a signal stopped the spin: one INFO line on ``node``'s logger, ``SIGINT:
+        stopping`` (the context is still valid: it reaches /rosout too). What the nodes log
+        after it is their shutdown; nothing there is above INFO."""
+        if self.stop.done() and node.context.ok():
+            node.get_logger().info(f"{signal.Signals(self.stop.result()).name}: stopping")
+
+    def deferred(self) -> _Deferred:
+        """``with signals.deferred():`` a signal only completes :attr:`stop` (callbacks may
+        run inside); the previous :attr:`interruptible` comes back on exit."""
+        return _Deferred(self)
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        # The main thread, between two bytecodes, possibly much later than the signal. Raises
+        # once at most: a second signal must not interrupt the handling of the first.
+        if self.signum is None:
+            self.signum = signum
+        if self.interruptible and not self._raised:
+            self._raised = True
+            raise KeyboardInterrupt
+
+    def _watch(self, fd: int) -> None:
+        while True:
+            try:
+                data = os.read(fd, 64)
+            except OSError:
+                return
+            if not data:
+                return
+            for signum in data:
+                if signum in self._signals:
+                    self._received(signum)
+
+    def _received(self, signum: int) -> None:
+        now = time.monotonic()
+        with self._lock:
+            first = self._first_s
+            if first is None:
+                self._first_s = now
+                if self.signum is None:
+                    self.signum = signum
+        if first is None:
+            if not self.stop.done():
+                self.stop.set_result(signum)  # its done callbacks run here, in this thread
+        elif now - first >= REPEAT_SIGNAL_S:
+            prog = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else "python"
+            os.write(2, f"{prog}: {signal.Signals(signum).name} again during shutdown: "
+                        "exiting at once\n".encode())
+            os._exit(interrupted_exit_code(signum))
+
+
+class _Deferred:
+    def __init__(self, signals: ShutdownSignals) -> None:
+        self._signals = signals
+        self._before = signals.interruptible
+
+    def __enter__(self) -> Future:
+        self._before = self._signals.interruptible
+        self._signals.interruptible = False
+        return self._signals.stop
+
+    def __exit__(self, *_exc: object) -> None:
+        self._signals.interruptible = self._before
+
+
+def spin_until_shutdown(executor, future: Future | None = None,
+                        context: Context | None = None, *,
+                        signals: ShutdownSignals | None = None) -> None:
+    """Spin until ``future`` completes, a signal asks to stop (``signals``: the process's
+    ShutdownSignals, installed) or the context shuts down (someone else's rclpy.shutdown).
+
+    The spin returns between two callbacks, with the context still valid: the caller then
+    shuts the executor down, cleans the nodes up and destroys them, and shuts the context
+    down last (spin_factories).
+
+    Events and single executors: ``spin_until_future_complete`` on one future completed by
+    any of the three (both executors wake when it completes, from any thread), not ``spin()``:
+    in this rclpy (Jazzy) ``EventsExecutor.spin()`` (and ``SingleThreadedExecutor.spin()``
+    without a timer) does not return after a context shutdown; the EventsExecutor then spins
+    at 100 % CPU forever. The multi-threaded executor is the opposite: its
+    ``spin_once(timeout)`` (and so ``spin_until_future_complete``) waits out the timeout
+    whenever a callback group is busy (100 lockstep steps took 5-15 s), while its ``spin()``
+    is fast: it runs in a thread, watched from here and shut down on the stop.
     """
     ctx = context or rclpy.get_default_context()
-    if isinstance(executor, MultiThreadedExecutor):
-        if future is None:
-            executor.spin()
-            return
-        thread = threading.Thread(target=executor.spin, name="executor", daemon=True)
-        thread.start()
-        while ctx.ok() and not future.done() and thread.is_alive():
-            time.sleep(0.02)
-        executor.shutdown()
-        thread.join(timeout=5.0)
-        return
-    if not isinstance(executor, Executor):
-        # EventsExecutor (C++): ONE spin_until_future_complete call for the whole run, on a
-        # future completed by ``future`` or by the context's shutdown (signal handler). Its
-        # event loop then never returns to Python between events, as spin_once does after
-        # each one: 10 to 30 % less CPU per lockstep step at 1 kHz, measured. One call, not a
-        # loop of short ones: each call leaves about 30 bytes behind in this rclpy (measured:
-        # +20 KiB/min per process with a 0.1 s timeout), and a realtime run must not grow.
-        stop = Future()
+    stop = Future()
 
-        def finish(*_: object) -> None:
-            if not stop.done():
-                stop.set_result(None)
+    def finish(*_: object) -> None:
+        if not stop.done():
+            stop.set_result(None)
 
-        if future is not None:
-            future.add_done_callback(finish)
-        ctx.on_shutdown(finish)
-        while ctx.ok() and not stop.done():
-            executor.spin_until_future_complete(stop, timeout_sec=SPIN_CHECK_S)
-        return
-    while ctx.ok() and (future is None or not future.done()):
-        executor.spin_once(timeout_sec=0.1)
+    sources = [f for f in (future, signals.stop if signals is not None else None)
+               if f is not None]
+    for f in sources:
+        f.add_done_callback(finish)
+    ctx.on_shutdown(finish)
+    try:
+        if isinstance(executor, MultiThreadedExecutor):
+            thread = threading.Thread(target=executor.spin, name="executor", daemon=True)
+            thread.start()
+            while ctx.ok() and not stop.done() and thread.is_alive():
+                time.sleep(0.02)
+            executor.shutdown()
+            thread.join(timeout=5.0)
+        elif not isinstance(executor, Executor):
+            # EventsExecutor (C++): ONE spin_until_future_complete call for the whole run.
+            # Its event loop then never returns to Python between events, as spin_once does
+            # after each one: 10 to 30 % less CPU per lockstep step at 1 kHz, measured. One
+            # call, not a loop of short ones: each call leaves about 30 bytes behind in this
+            # rclpy (measured: +20 KiB/min per process with a 0.1 s timeout), and a realtime
+            # run must not grow. The stop future's done callback (added by the executor) stops
+            # its event queue, from whichever thread completes it.
+            while ctx.ok() and not stop.done():
+                executor.spin_until_future_complete(stop, timeout_sec=SPIN_CHECK_S)
+        else:
+            # SingleThreadedExecutor: its spin_until_future_complete wakes it (a guard
+            # condition) when the future completes, from whichever thread.
+            while ctx.ok() and not stop.done():
+                executor.spin_until_future_complete(stop, timeout_sec=SPIN_CHECK_S)
+    finally:
+        for f in sources:
+            f.remove_done_callback(finish)
 
 
 def parse_runner_args(argv: Sequence[str], description: str, allow_nodes: bool = False
@@ -306,18 +527,30 @@ def run_nodes(factories: Sequence[Callable[[], Node]], argv: Sequence[str] | Non
               ) -> int:
     """The body of every ``main``: options, rclpy init, nodes, executor, clean shutdown.
 
-    Returns the process exit code: 0 on a normal or Ctrl-C exit, 2 when a parameter was
-    refused at start-up, 3 when real-time priority was refused.
+    Returns the process exit code: 0 on a normal exit or after SIGINT/SIGTERM, 2 when a
+    parameter was refused at start-up, 3 when real-time priority was refused.
     """
     argv = list(sys.argv if argv is None else argv)
     opts, ros_args = parse_runner_args(argv, description)
     return spin_factories(factories, opts, ros_args, done)
 
 
+def init_rclpy(args: Sequence[str] | None, context: Context | None = None) -> None:
+    """``rclpy.init`` without rclpy's signal handlers (ShutdownSignals handles them)."""
+    rclpy.init(args=None if args is None else list(args), context=context,
+               signal_handler_options=SignalHandlerOptions.NO)
+
+
 def spin_factories(factories: Sequence[Callable[[], Node]], opts: argparse.Namespace,
                    ros_args: list[str],
                    done: Callable[[list[Node]], Future | None] | None = None) -> int:
-    """Create the nodes and spin them on one executor until shutdown (or ``done``)."""
+    """Create the nodes and spin them on one executor until SIGINT/SIGTERM (ShutdownSignals),
+    ``done`` or a shutdown of the context; then shut the executor down, ``close()`` the nodes
+    that have it (bag_recorder: finish the bag), destroy them and shut the context down, in
+    that order, so that nothing the nodes do at the end meets a dead context.
+
+    A signal during start-up (before the spin) interrupts it at once; a repeated one during
+    the cleanup ends the process at once (ShutdownSignals). Exit codes as run_nodes."""
     if opts.rt_priority:
         try:
             set_realtime_priority(opts.rt_priority)
@@ -328,8 +561,20 @@ def spin_factories(factories: Sequence[Callable[[], Node]], opts: argparse.Names
     if bad_file is not None:
         print(f"error: {bad_file}", file=sys.stderr)
         return 2
+    signals = ShutdownSignals().install()   # after the RT priority: its thread inherits it
     try:
-        rclpy.init(args=ros_args)
+        return _spin_nodes(factories, opts, ros_args, done, signals)
+    except KeyboardInterrupt:  # SIGINT/SIGTERM during start-up
+        return 0
+    finally:
+        signals.uninstall()
+
+
+def _spin_nodes(factories: Sequence[Callable[[], Node]], opts: argparse.Namespace,
+                ros_args: list[str], done: Callable[[list[Node]], Future | None] | None,
+                signals: ShutdownSignals) -> int:
+    try:
+        init_rclpy(ros_args)
     except RuntimeError as exc:  # rclpy's RCLError: arguments rcl refuses
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
@@ -355,15 +600,19 @@ def spin_factories(factories: Sequence[Callable[[], Node]], opts: argparse.Names
         gc.collect()
         gc.freeze()
         future = done(nodes) if done is not None else None
-        spin_until_shutdown(executor, future)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        signals.interruptible = False  # callbacks run from here on: a signal is a stop request
+        spin_until_shutdown(executor, future, signals=signals)
+        if nodes:
+            signals.announce(nodes[0])
+    except ExternalShutdownException:  # someone else shut the context down
         pass
     except Exception:
-        # A callback that was running when SIGINT/SIGTERM shut the context down fails to
-        # publish on the dead context (RCLError): that is the shutdown itself, not a fault.
+        # After an external rclpy.shutdown() (not a signal: the context outlives the spin
+        # then), a callback still running fails on the dead context: that is the shutdown.
         if rclpy.ok():
             raise
     finally:
+        signals.interruptible = False
         if executor is not None:
             try:
                 executor.shutdown()

@@ -12,7 +12,11 @@ caller does about the input (drop it, hold the last good one, go safe) stays the
 During shutdown (the context is no longer ok) an exception is the shutdown itself (a publish
 on a dead context): it is dropped quietly, not reported, and the spin loop ends as the
 context says. Let through, the EventsExecutor would log it as FATAL with a traceback, and a
-Ctrl-C would look like a crash.
+Ctrl-C would look like a crash. The package's executables do not get there on a signal:
+common.ShutdownSignals replaces rclpy's handler, the spin returns between two callbacks and
+the context is shut down only after the nodes are destroyed. It still happens when something
+else shuts the context down while a callback runs (an rclpy.shutdown() from another thread,
+or rclpy's own signal handler in a program that kept it).
 """
 
 from __future__ import annotations

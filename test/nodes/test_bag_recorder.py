@@ -191,14 +191,68 @@ def test_in_process_discovery_and_best_effort(tmp_path):
     with bagio.open_bag(tmp_path / "b") as bag:
         assert bag.topics["/custom"] == bagio.TopicSummary("std_msgs/msg/String", 20)
         assert [m.data for _, m in bag.messages("/custom")] == [f"m{k}" for k in range(20)]
+        # The publisher's own QoS is the topic's offered profile; no publisher, no profile.
+        assert [q.reliability.name for q in bag.offered_qos("/custom")] == ["BEST_EFFORT"]
+        assert bag.offered_qos("/joint_states") == []
+
+
+def test_messages_published_while_the_recorder_starts_are_recorded(tmp_path, monkeypatch):
+    """The subscriptions come before the slow part of the start-up (the parameters-file
+    check, 2-3 s in a fresh process): a message published during it is recorded, and the
+    topic's offered QoS is its publisher's."""
+    from gpcleg_ros.nodes import common
+
+    rclpy.init()
+    try:
+        node = rclpy.create_node("plant_like")
+        pub = node.create_publisher(JointState, "/joint_states", common.STATE_PUB_QOS)
+        check = common.check_parameter_files
+        matched: list[int] = []
+
+        def slow_check(*args, **kwargs):
+            # Publish while the recorder is still starting: once its subscription exists.
+            t_end = time.monotonic() + 5.0
+            while pub.get_subscription_count() < 1 and time.monotonic() < t_end:
+                time.sleep(0.01)
+            matched.append(pub.get_subscription_count())
+            msg = JointState(name=["hip", "knee"], position=[1.0, 2.0])
+            msg.header.stamp.sec = 7
+            pub.publish(msg)
+            return check(*args, **kwargs)
+
+        monkeypatch.setattr(common, "check_parameter_files", slow_check)
+        rec = BagRecorderNode(parameter_overrides=[
+            rclpy.parameter.Parameter("output", value=str(tmp_path / "b")),
+            rclpy.parameter.Parameter("topics", value=["/joint_states"]),
+            rclpy.parameter.Parameter("status_period_s", value=0.0)])
+        assert matched == [1]
+        ex = SingleThreadedExecutor()
+        ex.add_node(rec)
+        rec.drain(ex)
+        assert rec.close() == {"/joint_states": 1}
+        ex.shutdown()
+        rec.destroy_node()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    with bagio.open_bag(tmp_path / "b") as bag:
+        assert [m.header.stamp.sec for _, m in bag.messages("/joint_states")] == [7]
+        (qos,) = bag.offered_qos("/joint_states")
+        assert (qos.reliability.name, qos.durability.name) == (
+            common.STATE_PUB_QOS.reliability.name, common.STATE_PUB_QOS.durability.name)
 
 
 def test_bad_parameters_are_refused(tmp_path):
     rclpy.init()
     try:
-        for name, value, words in [("storage", "zip", "storage='zip'"),
+        for name, value, words in [("storage", "zip", "'storage' = 'zip' is invalid: must be "
+                                                      "one of"),
                                    ("topic_types", ["joint_states"], "topic_types"),
-                                   ("flush_period_s", -1.0, "flush_period_s=-1.0")]:
+                                   ("flush_period_s", -1.0, "'flush_period_s' = -1.0 is invalid"),
+                                   ("topics", ["/a", "/a"], "'topics' = \\['/a', '/a'\\] is "
+                                                           "invalid: must be a non-empty list "
+                                                           "of unique strings"),
+                                   ("queue_depth", 2.5, "must be an integer; got a double")]:
             with pytest.raises(ValueError, match=words):
                 BagRecorderNode(parameter_overrides=[
                     rclpy.parameter.Parameter("output", value=str(tmp_path / name)),
@@ -290,3 +344,8 @@ def test_in_process_sim_time_stamps_and_steady_flush(tmp_path):
         rclpy.try_shutdown()
     with bagio.open_bag(tmp_path / "b") as bag:
         assert [t for t, _ in bag.messages("/joint_states")] == [5_000_000_000] * 3
+
+
+def test_the_recorder_parameters_module_knows_every_storage():
+    from gpcleg_ros.nodes.bag_recorder_params import STORAGE_CHOICES
+    assert sorted(STORAGE_CHOICES) == sorted(bagio.STORAGES)

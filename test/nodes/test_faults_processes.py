@@ -286,20 +286,25 @@ def running(ros_env, localhost_ros_context):
         graph.stop()  # a no-op when the test already stopped them
 
 
-#: The shutdown race of test_signal_during_a_callback_still_exits_cleanly (below): a callback
-#: that was running when the signal handler shut the context down fails to publish.
-SHUTDOWN_RACE = "publisher's context is invalid"
+#: What the old shutdown race looked like (rclpy's signal handler shut the context down under
+#: a running callback, which then failed to publish or log; see
+#: test_signal_during_a_callback_still_exits_cleanly below). The executables' own signal
+#: handling (common.ShutdownSignals) keeps the context valid until the nodes are destroyed.
+SHUTDOWN_RACE = ("publisher's context is invalid", "Failed to publish log message to rosout",
+                 "[FATAL]", "Traceback")
 
 
 def _stopped_cleanly(graph: Graph, sig: int = signal.SIGINT) -> None:
     """The signal stops every process by itself (no hang: Graph.stop would SIGKILL after
-    15 s) with exit code 0 -- or 1 from the known shutdown race, and only that."""
+    15 s) with exit code 0 and none of the shutdown race's output (the faults injected before
+    may have logged ERRORs; test_shutdown.py checks the log levels of a clean run)."""
     codes = graph.stop(sig)
     for name, rc in codes.items():
         log = graph.logs[name]
         assert "did not exit within 15 s" not in log, f"{name} hung after {sig!r}\n{log}"
-        assert rc == 0 or (rc == 1 and SHUTDOWN_RACE in log), \
-            f"{name}: exit code {rc} after {sig!r}\n{graph.log_text()}"
+        assert rc == 0, f"{name}: exit code {rc} after {sig!r}\n{graph.log_text()}"
+        race = [ln for ln in log.splitlines() if any(s in ln for s in SHUTDOWN_RACE)]
+        assert not race, f"{name}: after {sig!r}: {race}\n{graph.log_text()}"
 
 
 # ============================================================================ dead controller
@@ -449,8 +454,8 @@ def test_commands_from_another_writer_are_refused_and_never_reach_the_plant(
     watch.assert_states_finite_and_in_range()
     vmax = DEFAULT_MOTORS[0].voltage_limit_V
     assert all(abs(v[0]) <= vmax * (1 + 1e-12) for _, v in watch.motor)
-    # SIGTERM stops every process (rclpy's handler shuts the context down and the nodes'
-    # spin loop returns: no hang).
+    # SIGTERM stops every process (common.ShutdownSignals: the spin returns, the nodes are
+    # destroyed, then the context is shut down: no hang).
     _stopped_cleanly(graph, signal.SIGTERM)
 
 
@@ -509,9 +514,10 @@ class _SignalledMidCallback(Node):
         self.pub.publish(DiagnosticArray())   # the rest of the callback
 
 
-# Regression: rclpy's signal handler shuts the context down asynchronously; a callback running
-# at that moment publishes on the dead context (RCLError). spin_factories takes an exception
-# raised after the context stopped being ok() as the shutdown it is (exit 0).
+# Regression: something else (formerly rclpy's signal handler, now only an rclpy.shutdown()
+# from elsewhere) shuts the context down under a running callback, which then publishes on the
+# dead context (RCLError). spin_factories takes an exception raised after the context stopped
+# being ok() as the shutdown it is (exit 0).
 def test_signal_during_a_callback_still_exits_cleanly() -> None:
     opts = argparse.Namespace(rt_priority=0, executor="events", threads=None)
     try:
