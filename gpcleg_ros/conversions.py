@@ -6,6 +6,11 @@ well-formed stamps) and a bad one raises :class:`MessageError`, a ``ValueError``
 names the field, its value and the rule it broke. Outgoing messages are preallocated once
 (``make_*``) and refilled in place (``fill_*``) so the hot path does not allocate messages.
 
+Serialized (CDR) messages, the per-step topics' raw form: hand-written in-place writers and
+fast-path readers only where bench/bench_cdr.py shows the 1 kHz budget needs them, rclpy's
+``serialize_message`` / ``deserialize_message`` for everything else (section "Serialized (CDR)
+messages" below; the decisions and figures: docs/HANDWRITTEN.md).
+
 Times are integer nanoseconds (``int``) everywhere: ``builtin_interfaces/Time`` and
 ``Duration`` convert exactly, so lockstep stamps match with ``==`` and reference grids line
 up bit for bit.
@@ -35,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.serialization import deserialize_message, serialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -448,25 +454,34 @@ def read_trajectory(msg: JointTrajectory, joints: Sequence[str], exact: bool = F
 
 
 # --------------------------------------------------------------------------------------------
-# Serialized (CDR) fast path for the per-step topics
+# Serialized (CDR) messages: hand-written fast paths, rclpy for everything else
 # --------------------------------------------------------------------------------------------
-# Building and parsing rclpy message objects costs more than everything else on the hot path
-# (a JointState round trip ~100 us against ~30 us for the same data as bytes: generated message
-# classes construct Header/Time objects field by field). The plant and the controllers
-# therefore publish preallocated serialized messages and subscribe with raw=True. The wire
-# format is unchanged -- standard ROS 2 CDR, little endian (encapsulation 00 01 00 00), which is
-# what rmw_fastrtps writes -- so recorders and other nodes see ordinary JointState and Clock
-# messages. Layout of sensor_msgs/JointState (offsets from the end of the 4-byte encapsulation
-# header, each primitive aligned to its size, a double array aligned to 8 only if not empty):
+# Building and parsing rclpy message objects costs more than everything else on the hot path,
+# so the plant and the controllers publish preallocated serialized messages and subscribe with
+# raw=True. The wire format is standard ROS 2 CDR, little endian (encapsulation 00 01 00 00), so
+# recorders and other nodes see ordinary messages. Hand-written here is only what
+# bench/bench_cdr.py shows the 1 kHz period needs (figures in bench/results/cdr.txt, the
+# decisions in docs/HANDWRITTEN.md); test/nodes/test_conversions_fuzz.py checks each one byte for
+# byte against rclpy.serialization and rosbags:
+#   - the in-place writers (RawJointStateWriter, RawCommandWriter, RawTrajectoryWriter) and the
+#     layout they patch (_CdrWriter: encode_joint_state, encode_trajectory): a 2-joint state
+#     3 us against 12 us to fill a message and serialize_message it, a command 1 against 9;
+#   - the readers' fast paths for the writers' own layout (_Template: RawJointStateReader,
+#     read_command_raw; strided views: read_trajectory_raw): 3 / 1.6 / 90-100 us against
+#     21 / 18 / 390-670 us for deserialize_message and the message validation.
+# Anything else -- another layout, or anything malformed -- is read by
+# rclpy.serialization.deserialize_message and validated as a message object (JointStateReader,
+# read_command, read_trajectory), so the serialized and the message paths accept the same
+# messages and refuse them with the same text by construction. /clock (lockstep only: no
+# deadline) goes through rclpy both ways.
+# Layout of sensor_msgs/JointState (offsets from the end of the 4-byte encapsulation header,
+# each primitive aligned to its size, a double array aligned to 8 only if not empty):
 #   int32 stamp.sec, uint32 stamp.nanosec, string frame_id (uint32 length incl. NUL, bytes),
 #   sequence<string> name (uint32 count, then per string: align 4, uint32 length, bytes),
 #   sequence<double> position, velocity, effort (align 4, uint32 count, [align 8, doubles]).
-# The readers below decode into a light view with the message's attribute names and then apply
-# exactly the validation of JointStateReader / read_command, so both paths refuse the same
-# messages with the same text. Tests check both directions against rclpy.serialization.
 
 CDR_LE_HEADER = b"\x00\x01\x00\x00"
-_MAX_SEQUENCE = 1 << 16  # refuse absurd counts before allocating
+_MAX_SEQUENCE = 1 << 16  # the fast paths leave absurd counts to the library
 
 
 class _Stamp:
@@ -487,82 +502,43 @@ class _Header:
         self.frame_id = frame_id
 
 
-class RawJointState:
-    """A decoded serialized JointState with the message's attribute names (tuples of floats)."""
-
-    __slots__ = ("header", "name", "position", "velocity", "effort")
-
-    def __init__(self, header: _Header, name: list[str], position: tuple[float, ...],
-                 velocity: tuple[float, ...], effort: tuple[float, ...]) -> None:
-        self.header = header
-        self.name = name
-        self.position = position
-        self.velocity = velocity
-        self.effort = effort
-
-
 def _pad(off: int, align: int) -> int:
     """Offset ``off`` (absolute, the CDR origin is byte 4) rounded up to ``align``."""
     rel = off - 4
     return off + (-rel % align)
 
 
-def decode_joint_state(buf: bytes) -> RawJointState:
-    """Parse a serialized sensor_msgs/JointState; MessageError when malformed or truncated."""
-    n_buf = len(buf)
-    if n_buf < 4 or buf[0] != 0 or buf[1] != 1:
-        raise MessageError(f"JointState: serialized data starts {bytes(buf[:4]).hex()}, expected "
-                           "CDR little endian (00 01 ...)")
-    unpack = struct.unpack_from
+def _deserialize(buf: bytes, cls: type, what: str) -> object:
+    """``rclpy.serialization.deserialize_message``; MessageError when it refuses the data."""
+    data = buf if isinstance(buf, bytes) else bytes(buf)   # rclpy takes bytes only
     try:
-        sec, nanosec = unpack("<iI", buf, 4)
-        (length,) = unpack("<I", buf, 12)
-        off = 16
-        if length > n_buf - off:
-            raise MessageError("JointState: frame_id runs past the end of the data")
-        frame_id = bytes(buf[off:off + max(length - 1, 0)]).decode("utf-8")
-        off = _pad(off + length, 4)
-        (count,) = unpack("<I", buf, off)
-        off += 4
-        if count > _MAX_SEQUENCE:
-            raise MessageError(f"JointState.name has {count} entries, too many")
-        names = []
-        for _ in range(count):
-            off = _pad(off, 4)
-            (length,) = unpack("<I", buf, off)
-            off += 4
-            if length > n_buf - off:
-                raise MessageError("JointState: a name runs past the end of the data")
-            names.append(bytes(buf[off:off + max(length - 1, 0)]).decode("utf-8"))
-            off += length
-        arrays = []
-        for _ in range(3):
-            off = _pad(off, 4)
-            (count,) = unpack("<I", buf, off)
-            off += 4
-            if count > _MAX_SEQUENCE:
-                raise MessageError(f"JointState: a value array has {count} entries, too many")
-            if count:
-                off = _pad(off, 8)
-                arrays.append(unpack(f"<{count}d", buf, off))
-                off += 8 * count
-            else:
-                arrays.append(())
-    except struct.error:
-        raise MessageError(f"JointState: serialized data truncated ({n_buf} bytes)") from None
-    except UnicodeDecodeError as exc:
-        raise MessageError(f"JointState: a string is not UTF-8 ({exc})") from None
-    return RawJointState(_Header(_Stamp(sec, nanosec), frame_id), names, *arrays)
+        return deserialize_message(data, cls)
+    except (RuntimeError, ValueError) as exc:   # rclpy's RMWError is a RuntimeError
+        reason = str(exc).split(", at ")[0]     # not the C++ source location
+        raise MessageError(f"{what}: serialized data ({len(data)} bytes, starting "
+                           f"{data[:4].hex()}) is not a valid CDR {what} ({reason})") from None
+
+
+def decode_joint_state(buf: bytes) -> JointState:
+    """A serialized sensor_msgs/JointState of any layout as a message (rclpy's deserializer:
+    the general path, off the fast path's template); MessageError when malformed."""
+    return _deserialize(buf, JointState, "JointState")  # type: ignore[return-value]
 
 
 class _CdrWriter:
-    """Little-endian CDR serialization with zeroed padding (the encoders below)."""
+    """Little-endian CDR serialization with zeroed padding: the writers' templates, built once
+    per writer (so not timed per message); byte for byte what rosbags writes."""
 
     def __init__(self) -> None:
         self.out = bytearray(CDR_LE_HEADER)
+        self.padding: list[tuple[int, int]] = []   # (start, end) of every alignment gap
 
     def pad(self, align: int) -> None:
-        self.out.extend(bytes(_pad(len(self.out), align) - len(self.out)))
+        start = len(self.out)
+        end = _pad(start, align)
+        if end > start:
+            self.padding.append((start, end))
+            self.out.extend(bytes(end - start))
 
     def uint32(self, n: int) -> None:
         self.pad(4)
@@ -573,7 +549,14 @@ class _CdrWriter:
         self.out.extend(struct.pack("<iI", sec, nanosec))
 
     def string(self, text: str) -> None:
-        data = text.encode("utf-8") + b"\x00"
+        # rclpy cuts a string at a NUL and cannot encode a lone surrogate: refuse both rather
+        # than write what no library would read back.
+        if "\x00" in text:
+            raise MessageError(f"string {text!r} contains NUL, which CDR strings cannot hold")
+        try:
+            data = text.encode("utf-8") + b"\x00"
+        except UnicodeEncodeError as exc:
+            raise MessageError(f"string {text!r} is not encodable as UTF-8 ({exc})") from None
         self.uint32(len(data))
         self.out.extend(data)
 
@@ -598,11 +581,9 @@ class _CdrWriter:
             self.string(str(n))
 
 
-def encode_joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[float],
-                       velocity: Sequence[float], effort: Sequence[float],
-                       frame_id: str = "") -> tuple[bytearray, dict[str, int]]:
-    """Serialize a JointState (zeroed padding, exact length) and return it with the byte
-    offsets of ``stamp`` and of the first double of each non-empty array."""
+def _joint_state_layout(stamp_ns: int, names: Sequence[str], position: Sequence[float],
+                        velocity: Sequence[float], effort: Sequence[float],
+                        frame_id: str) -> tuple[_CdrWriter, dict[str, int]]:
     w = _CdrWriter()
     offsets: dict[str, int] = {"stamp": len(w.out)}
     w.header(stamp_ns, frame_id, names)
@@ -610,6 +591,15 @@ def encode_joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[f
         first = w.doubles(values)
         if first is not None:
             offsets[key] = first
+    return w, offsets
+
+
+def encode_joint_state(stamp_ns: int, names: Sequence[str], position: Sequence[float],
+                       velocity: Sequence[float], effort: Sequence[float],
+                       frame_id: str = "") -> tuple[bytearray, dict[str, int]]:
+    """Serialize a JointState (zeroed padding, exact length) and return it with the byte
+    offsets of ``stamp`` and of the first double of each non-empty array."""
+    w, offsets = _joint_state_layout(stamp_ns, names, position, velocity, effort, frame_id)
     return w.out, offsets
 
 
@@ -671,38 +661,55 @@ class RawCommandWriter:
 
 
 # Fast path. The plant and the controllers publish with the writers above, so on the per-step
-# topics every message has one exact layout: that of the writer's template (empty frame_id,
-# the expected names, fixed array lengths, zeroed padding); only the stamp and the doubles
-# change. A message whose bytes outside those fields equal the template's is read with one
-# struct call; its stamp and values are then checked with the same rules as the full path,
-# and anything else -- another layout, padding bytes that are not zero, a bad stamp, a
-# non-finite or out-of-range value -- goes through the full decode and validation, which
-# accepts or refuses it exactly as before (and raises the same error text).
+# topics every message has one layout: that of the writer's template (empty frame_id, the
+# expected names, fixed array lengths); only the stamp and the doubles change. A message whose
+# bytes outside those fields equal the template's is read with one struct call; its stamp and
+# values are then checked with the same rules as the message path. Alignment padding is not
+# compared: CDR leaves its value undefined, every deserializer skips it, and Fast-CDR leaves it
+# uninitialised, so a node that publishes message objects (the identifier) sends arbitrary
+# bytes there and still takes the fast path. Anything else -- another layout, a bad stamp, a
+# non-finite or out-of-range value -- goes to rclpy's deserializer and the message-object
+# validation, which accepts or refuses it with the message path's text.
 class _Template:
     """The fixed bytes of one writer layout and where its stamp and doubles sit."""
 
     __slots__ = ("length", "fixed", "values")
 
     def __init__(self, names: Sequence[str], counts: tuple[int, int, int]) -> None:
-        buf, off = encode_joint_state(0, names, *([0.0] * c for c in counts))
-        self.length = len(buf)
-        data = bytes(buf)
-        spans = []        # (start, end) of every byte range that must match the template
-        pos = 12          # after encapsulation (4) and stamp (8)
+        w, off = _joint_state_layout(0, names, *([0.0] * c for c in counts), "")
+        data = bytes(w.out)
+        self.length = len(data)
+        # free[i]: byte i is not compared -- the encapsulation and the stamp (checked apart),
+        # the alignment gaps and the doubles.
+        free = bytearray(len(data))
+        free[:12] = b"\x01" * 12
+        for a, b_ in w.padding:
+            free[a:b_] = b"\x01" * (b_ - a)
         fmt = "<"
         first = None
+        pos = 0
         for key, c in zip(("position", "velocity", "effort"), counts):
             if c:
                 o = off[key]
-                spans.append((pos, o))
+                free[o:o + 8 * c] = b"\x01" * (8 * c)
                 if first is None:
                     first = o
                 else:
                     fmt += f"{o - pos}x"
                 fmt += f"{c}d"
                 pos = o + 8 * c
-        spans.append((pos, len(data)))
-        self.fixed = tuple((a, b_, data[a:b_]) for a, b_ in spans if b_ > a)
+        spans = []        # (start, end, bytes) of every range that must match the template
+        i = 0
+        while i < len(data):
+            if free[i]:
+                i += 1
+                continue
+            j = i
+            while j < len(data) and not free[j]:
+                j += 1
+            spans.append((i, j, data[i:j]))
+            i = j
+        self.fixed = tuple(spans)
         self.values = (first, struct.Struct(fmt)) if first is not None else None
 
     def match(self, buf: bytes) -> bool:
@@ -740,7 +747,7 @@ class RawJointStateReader(JointStateReader):
                 s.velocity[:] = v[n:2 * n]
                 s.effort[:] = v[2 * n:]
                 return s
-        return super().read(decode_joint_state(msg))  # type: ignore[arg-type]
+        return super().read(decode_joint_state(msg))
 
 
 _COMMAND_TEMPLATES: dict[str, _Template] = {}
@@ -758,36 +765,40 @@ def read_command_raw(buf: bytes, joint: str, max_abs: float = math.inf,
         (value,) = values.unpack_from(buf, first)
         if sec >= 0 and nanosec < NS_PER_S and math.isfinite(value) and abs(value) <= max_abs:
             return Command(sec * NS_PER_S + nanosec, value)
-    return read_command(decode_joint_state(buf), joint, max_abs, unit)  # type: ignore[arg-type]
+    return read_command(decode_joint_state(buf), joint, max_abs, unit)
 
 
+# /clock goes through rclpy both ways: it exists only in lockstep, which has no deadline, and
+# there the library costs ~5 us more per message to write and ~8 us more to read than the
+# hand-written struct calls did (bench_cdr), at most one message per step.
 def decode_clock(buf: bytes) -> int:
-    """Serialized rosgraph_msgs/Clock -> integer ns; MessageError when malformed."""
-    if len(buf) < 12 or buf[0] != 0 or buf[1] != 1:
-        raise MessageError(f"Clock: serialized data ({len(buf)} bytes, starts "
-                           f"{bytes(buf[:4]).hex()}) is not CDR little endian")
-    sec, nanosec = struct.unpack_from("<iI", buf, 4)
-    return time_to_ns(_Stamp(sec, nanosec), "clock")  # type: ignore[arg-type]
+    """Serialized rosgraph_msgs/Clock -> integer ns (rclpy's deserializer); MessageError when
+    malformed or not a valid time."""
+    msg: Clock = _deserialize(buf, Clock, "Clock")  # type: ignore[assignment]
+    return time_to_ns(msg.clock, "clock")
 
 
 class RawClockWriter:
-    """A preallocated serialized rosgraph_msgs/Clock."""
+    """A preallocated rosgraph_msgs/Clock, serialized by rclpy on each ``fill`` (a Clock has
+    no padding and a fixed size, so serialize_message writes exactly its 12 bytes)."""
 
     def __init__(self) -> None:
-        self.buf = bytearray(CDR_LE_HEADER + bytes(8))
-        self.data = bytes(self.buf)
+        self.msg = Clock()
+        self.data = serialize_message(self.msg)
 
     def fill(self, stamp_ns: int) -> bytes:
-        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
-        struct.pack_into("<iI", self.buf, 4, sec, nanosec)
-        self.data = bytes(self.buf)
+        """Set the stamp (ns, MessageError when it is not a valid Time); the bytes to publish."""
+        ns_to_time(stamp_ns, self.msg.clock)
+        self.data = serialize_message(self.msg)
         return self.data
 
 
-# Serialized trajectory_msgs/JointTrajectory (the reference, ~10 messages/s). As rclpy
-# objects a 33-point reference costs ~140 us to publish and ~350 us per subscriber to
-# deserialize and read; in one process (``composed``) at 1 kHz that blocked the executor for
-# about a millisecond every 100 ms, a missed step each time. Layout after the header
+# Serialized trajectory_msgs/JointTrajectory (the reference, 2-10 messages/s). As rclpy
+# objects a 33 / 53-point reference costs ~150 / 235 us to publish and ~390 / 670 us per
+# subscriber to deserialize and read (bench_cdr), in one go: in one process (``composed``) at
+# 1 kHz that blocked the executor for about a millisecond every 100 ms, a missed step each
+# time. Written in place and read through strided views it costs ~8 and ~95 us.
+# Layout after the header
 # (int32 sec, uint32 nanosec, string frame_id): sequence<string> joint_names; uint32 point
 # count; per point sequence<double> positions, velocities, accelerations, effort (align 4,
 # uint32 count, [align 8, doubles]), then time_from_start (int32 sec, uint32 nanosec). With
@@ -795,32 +806,20 @@ class RawClockWriter:
 # starts 8-aligned again; one that starts at 4 mod 8 is 60 bytes. So every point after the
 # first has one layout at a constant stride when all have the same counts, and numpy reads
 # them (and the first, by its own offsets) with strided views.
-class _RawPoint:
-    __slots__ = ("positions", "velocities", "accelerations", "effort", "time_from_start")
-
-    def __init__(self, arrays: list[tuple[float, ...]], tfs: _Stamp) -> None:
-        self.positions, self.velocities, self.accelerations, self.effort = arrays
-        self.time_from_start = tfs
-
-
-class RawJointTrajectory:
-    """A decoded serialized JointTrajectory with the message's attribute names."""
-
-    __slots__ = ("header", "joint_names", "points")
-
-    def __init__(self, header: _Header, joint_names: list[str], points: list[_RawPoint]) -> None:
-        self.header = header
-        self.joint_names = joint_names
-        self.points = points
-
-
 def _read_string(buf: bytes, off: int, what: str) -> tuple[str, int]:
+    """The CDR string at ``off`` (aligned first) and the offset after it. Strict: a string the
+    libraries read differently -- no terminating NUL (rclpy keeps the last byte, rosbags
+    refuses), an inner NUL (rclpy cuts there), not UTF-8 (rclpy replaces) -- raises, and the
+    caller leaves the message to rclpy."""
     off = _pad(off, 4)
     (length,) = struct.unpack_from("<I", buf, off)
     off += 4
     if length > len(buf) - off:
         raise MessageError(f"JointTrajectory: {what} runs past the end of the data")
-    return bytes(buf[off:off + max(length - 1, 0)]).decode("utf-8"), off + length
+    raw = bytes(buf[off:off + length])
+    if not raw or raw[-1] != 0 or b"\x00" in raw[:-1]:
+        raise MessageError(f"JointTrajectory: {what} is not one NUL-terminated string")
+    return raw[:-1].decode("utf-8"), off + length
 
 
 def _trajectory_head(buf: bytes) -> tuple[_Header, list[str], int, int]:
@@ -870,20 +869,10 @@ def _trajectory_point(buf: bytes, off: int) -> tuple[list[tuple[float, ...]], _S
     return arrays, _Stamp(sec, nanosec), off + 8, where
 
 
-def decode_trajectory(buf: bytes) -> RawJointTrajectory:
-    """Parse a serialized trajectory_msgs/JointTrajectory; MessageError when malformed."""
-    try:
-        header, names, n_points, off = _trajectory_head(buf)
-        points = []
-        for _ in range(n_points):
-            arrays, tfs, off, _ = _trajectory_point(buf, off)
-            points.append(_RawPoint(arrays, tfs))
-    except struct.error:
-        raise MessageError(f"JointTrajectory: serialized data truncated ({len(buf)} bytes)") \
-            from None
-    except UnicodeDecodeError as exc:
-        raise MessageError(f"JointTrajectory: a string is not UTF-8 ({exc})") from None
-    return RawJointTrajectory(header, names, points)
+def decode_trajectory(buf: bytes) -> JointTrajectory:
+    """A serialized trajectory_msgs/JointTrajectory of any layout as a message (rclpy's
+    deserializer: the general path, off the strided one); MessageError when malformed."""
+    return _deserialize(buf, JointTrajectory, "JointTrajectory")  # type: ignore[return-value]
 
 
 def _strided(buf: bytes, dtype: str, first: int, n: int, stride: int, width: int
@@ -899,9 +888,9 @@ def read_trajectory_raw(buf: bytes, joints: Sequence[str], exact: bool = False
     """read_trajectory for a serialized message (same rules, same error texts).
 
     Fast path: every point has the first point's layout (the case of every message
-    gait_reference writes) and all values are valid -> strided numpy views. Anything else
-    goes through the full decode and ``read_trajectory``, which accepts or refuses it exactly
-    as for a message object.
+    gait_reference writes, and of any publisher of positions and velocities only) and all
+    values are valid -> strided numpy views. Anything else goes to rclpy's deserializer and
+    ``read_trajectory``, which accepts or refuses it exactly as for a message object.
     """
     try:
         seg = _read_uniform(buf, joints, exact)
@@ -909,7 +898,7 @@ def read_trajectory_raw(buf: bytes, joints: Sequence[str], exact: bool = False
         seg = None
     if seg is not None:
         return seg
-    return read_trajectory(decode_trajectory(buf), joints, exact)  # type: ignore[arg-type]
+    return read_trajectory(decode_trajectory(buf), joints, exact)
 
 
 def _views(buf: bytes, n: int, off: int, nn: int, counts: tuple[int, ...] | None = None

@@ -2,8 +2,8 @@
 
 The fuzz tests feed arbitrary field values (and arbitrary bytes, for the serialized fast path)
 into the decoders: they either return finite, well-formed arrays or raise MessageError (a
-ValueError) -- never anything else, never NaN. The CDR encoder/decoder are checked both ways
-against rclpy.serialization.
+ValueError) -- never anything else, never NaN. The hand-written CDR paths are checked byte for
+byte against rclpy.serialization and rosbags in test_conversions_fuzz.py.
 """
 
 from __future__ import annotations
@@ -348,17 +348,24 @@ text = st.text(alphabet=st.characters(codec="utf-8", exclude_characters="\x00"),
 @given(names=st.lists(text, max_size=4), pos=st.lists(finite, max_size=4),
        vel=st.lists(finite, max_size=4), eff=st.lists(finite, max_size=4), frame=text,
        stamp=st.integers(0, (2**31 - 1) * 10**9))
-def test_cdr_encode_decode_agree_with_rclpy(names, pos, vel, eff, frame, stamp) -> None:
+def test_cdr_encoder_round_trips_through_rclpy(names, pos, vel, eff, frame, stamp) -> None:
     buf, _ = cv.encode_joint_state(stamp, names, pos, vel, eff, frame)
     msg = deserialize_message(bytes(buf), JointState)       # ours -> rclpy
     assert (msg.name, list(msg.position), list(msg.velocity), list(msg.effort)) == \
         (names, pos, vel, eff)
     assert msg.header.frame_id == frame and cv.time_to_ns(msg.header.stamp) == stamp
-    raw = cv.decode_joint_state(serialize_message(msg))     # rclpy -> ours
-    assert (raw.name, list(raw.position), list(raw.velocity), list(raw.effort)) == \
-        (names, pos, vel, eff)
-    assert raw.header.frame_id == frame
-    assert cv.time_to_ns(raw.header.stamp) == stamp  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("decode, what", [(cv.decode_joint_state, "JointState"),
+                                          (cv.decode_trajectory, "JointTrajectory"),
+                                          (cv.decode_clock, "Clock")])
+@pytest.mark.parametrize("data", [b"", b"\x00\x01\x00", b"\x00\x01\x00\x00\x01",
+                                  b"\x00\x01\x00\x00" + b"\xff" * 7])
+def test_general_decoders_refuse_garbage_with_message_error(decode, what, data) -> None:
+    """rclpy's refusal (an RMWError) becomes a MessageError naming the type and the size, the
+    one exception the nodes catch."""
+    with pytest.raises(cv.MessageError, match=rf"^{what}: serialized data \({len(data)} bytes"):
+        decode(data)
 
 
 def test_raw_writers_round_trip_through_rclpy() -> None:
