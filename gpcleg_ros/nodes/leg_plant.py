@@ -2,9 +2,9 @@
 
 Publishes ``/joint_states`` (measured q rad, q' rad/s, effort N m), ``/motor_states`` (winding
 voltage V as position, current A as velocity, joint torque delivered to the link N m as
-effort), ``/clock`` (lockstep only) and ``/diagnostics``; takes one command stream per joint on
-``/<joint>/command`` (JointState, one name, ``effort=[value]`` in N m for ``command_mode``
-torque, V for voltage; ``header.stamp`` = stamp of the state it answers).
+effort), ``/clock`` (lockstep and paced) and ``/diagnostics``; takes one command stream per
+joint on ``/<joint>/command`` (JointState, one name, ``effort=[value]`` in N m for
+``command_mode`` torque, V for voltage; ``header.stamp`` = stamp of the state it answers).
 
 Timing modes (``timing_mode``):
 
@@ -22,6 +22,20 @@ lockstep
     which joint it waits for). ``max_duration_s`` > 0 stops stepping at that simulated time
     (the final state is still published). ``clock_every_n_steps`` > 1 publishes /clock only
     every n-th step (cheaper at 1 kHz). The plant needs no use_sim_time: it is the clock.
+paced
+    Lockstep, with a wall-clock floor: the same protocol, /clock, states, command handling and
+    writer pinning, so a paced run publishes the same messages as a lockstep run, bit for bit
+    (the other nodes run with use_sim_time as in lockstep and cannot tell the two apart).
+    State k is published once every expected command for state k-1 has arrived and not
+    before the wall time ``t_wall0 + k / rate_hz`` (t_wall0: when state 0 went out); when the
+    commands come early, a steady-clock one-shot timer holds the step until then. When the
+    machine stalls, simulated time falls behind instead of running without commands. A step
+    at most ``paced_catch_up_s`` (20 ms) behind that schedule keeps it (timer latency and
+    short hiccups are caught up); a later one re-anchors the schedule at itself, so the run
+    goes on at 1x from there instead of fast-forwarding to rejoin the wall clock: someone
+    watching it live sees a pause, not a burst (plant_stats.PacedSchedule). /diagnostics
+    reports ``lag_s`` (wall time since state 0 minus the simulated time), ``reanchors`` and
+    the real-time factor.
 realtime
     A steady wall-clock timer at ``rate_hz``; the clock starts at its first tick. At tick k
     the plant integrates [t_{k-1}, t_k] with, per joint, the command that answered the state
@@ -56,7 +70,10 @@ of the machine) and writes them as CSV when the node is destroyed, so that a ben
 set each miss against what else happened on the machine at that instant (bench_realtime.py
 does, against a stall probe).
 
-Command validation (both modes): NaN/Inf, a wrong joint name, a wrong array length, non-empty
+Real-time factor (every mode): /diagnostics reports ``real_time_factor`` (simulated s per wall
+s over the last report period) and ``real_time_factor_overall`` (since state 0).
+
+Command validation (every mode): NaN/Inf, a wrong joint name, a wrong array length, non-empty
 position/velocity, a malformed stamp, or ``|value| > max_abs_command`` is rejected, counted
 and reported with the reason on /diagnostics. It never displaces the last valid command and
 never reaches the plant.
@@ -66,6 +83,7 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import math
 import os
 import sys
 import time
@@ -94,8 +112,8 @@ from gpcleg_ros.nodes.leg_plant_params import (  # noqa: F401
     LegPlantConfig, _build_physics, _writers, command_limits, leg_plant_specs)
 from gpcleg_ros.nodes.pinned_input import PinnedInput, pinning_on
 from gpcleg_ros.nodes.plant_stats import (  # noqa: F401
-    MISS_LOG_HEADER, MISS_LOG_MAX_ROWS, RUN_STATS_SETTLE_S, DurationHistogram, run_summary,
-    write_miss_log_csv)
+    MISS_LOG_HEADER, MISS_LOG_MAX_ROWS, RUN_STATS_SETTLE_S, DurationHistogram, PacedSchedule,
+    RealTimeFactor, run_summary, write_miss_log_csv)
 from gpcleg_ros.parameters import ParameterError, RuntimeUpdater, declare
 
 
@@ -144,7 +162,11 @@ class LegPlantNode(GpclegNode):
                 os.path.abspath(cfg.miss_log_path))):
             raise ParameterError("miss_log_path", cfg.miss_log_path,
                                  "its directory does not exist")
-        self.lockstep = cfg.timing_mode == "lockstep"
+        # Paced is lockstep (protocol, messages, pinning) plus a wall-clock floor, so every
+        # lockstep branch below is paced's too.
+        self.lockstep = cfg.timing_mode in ("lockstep", "paced")
+        self.pacer = PacedSchedule(self.dt_ns * 1e-9, cfg.paced_catch_up_s) \
+            if cfg.timing_mode == "paced" else None
         self.expected = tuple(JOINTS.index(j) for j in cfg.command_joints)
         self._updater = RuntimeUpdater(self, self._specs, values, self._apply_runtime)
         self._watchdog_periods = cfg.watchdog_periods
@@ -221,6 +243,10 @@ class LegPlantNode(GpclegNode):
         self._seen_progress = -1
         self._wait_since = 0.0
         self._publish_diag_soon = False
+        self.rtf = RealTimeFactor()       # every mode; started at state 0
+        self._end_wall: float | None = None  # perf_counter() s when max_duration_s stopped it
+        self.wall_clock_waits = 0         # paced: steps held back by the wall clock
+        self._pace_pending = False        # paced: every command is in, the step waits
 
         self._clock_pub = self.create_publisher(Clock, common.CLOCK_TOPIC, common.CLOCK_QOS) \
             if self.lockstep else None
@@ -249,10 +275,16 @@ class LegPlantNode(GpclegNode):
         self._diag_due_k = -1             # realtime: a report is due (step it fell due at)
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
                                                wrap("diagnostics timer", self._on_diag_timer))
+        self._pace_timer = None
         if self.lockstep:
             self._start_timer = common.steady_timer(self, 0.02,
                                                     wrap("lockstep start", self._try_start))
             self._resend_timer = None
+            if self.pacer is not None:
+                # One-shot: armed (period = the wait, reset) when commands come early.
+                self._pace_timer = common.steady_timer(self, 1.0 / cfg.rate_hz,
+                                                       wrap("paced wait", self._on_pace_timer))
+                self._pace_timer.cancel()
         else:
             self._tick_timer = None
             self._start_realtime()
@@ -304,10 +336,14 @@ class LegPlantNode(GpclegNode):
     def _finish(self) -> None:
         self.running = False
         self.finished = True
+        self._end_wall = time.perf_counter()
+        self.rtf.stop(self._end_wall)
         if self.lockstep and self._resend_timer is not None:
             self._resend_timer.cancel()
         elif not self.lockstep and self._tick_timer is not None:
             self._tick_timer.cancel()
+        if self._pace_timer is not None:
+            self._pace_timer.cancel()
         self.get_logger().info(f"max_duration_s reached at t = {self.stamp_ns * 1e-9:.6f} s "
                                f"after {self.k} steps; stopped stepping")
         self.publish_diagnostics()
@@ -342,11 +378,16 @@ class LegPlantNode(GpclegNode):
         self.running = True
         self._wait_since = time.monotonic()
         self._begin_wait()
+        now = time.perf_counter()
+        if self.pacer is not None:
+            self.pacer.start(now)   # read before state 0 goes out: no state is early
+        self.rtf.start(now)
         self._publish_state()
         self._resend_timer = common.steady_timer(self, self.cfg.lockstep_resend_s,
                                                  self.guard.wrap("lockstep resend",
                                                                  self._check_progress))
-        self.get_logger().info(f"lockstep started: {self.cfg.rate_hz:g} Hz, expecting "
+        self.get_logger().info(f"{self.cfg.timing_mode} started: {self.cfg.rate_hz:g} Hz, "
+                               "expecting "
                                f"{', '.join(JOINTS[j] for j in self.expected)}")
 
     def _begin_wait(self) -> None:
@@ -354,6 +395,11 @@ class LegPlantNode(GpclegNode):
 
     def _check_progress(self) -> None:
         if not self.running:
+            return
+        if self._pace_pending:
+            # paced: waiting for the wall clock, not for a message; a re-send would only
+            # add duplicate answers to the command streams.
+            self._seen_progress = self._progress
             return
         if self._progress == self._seen_progress:
             for pin in self._pins.values():
@@ -386,6 +432,21 @@ class LegPlantNode(GpclegNode):
             if not self._fresh[i]:
                 return
         self._record_latency()
+        if self.pacer is not None:
+            wait = self.pacer.wait_s(self.k + 1, time.perf_counter())
+            if wait > 0.0:
+                # Every command is in before the wall clock allows the next state: hold the
+                # whole step, integration included, so that until then the plant's state is
+                # still that of the published t_k (reports, a re-send).
+                self.wall_clock_waits += 1
+                self._pace_pending = True
+                self._arm_pace(wait)
+                return
+        self._lockstep_step()
+
+    def _lockstep_step(self) -> None:
+        """Integrate [t_k, t_k + dt] with the commands of state k, then publish state k+1
+        (and stop at max_duration_s)."""
         self._integrate()
         if self._max_steps >= 0 and self.k >= self._max_steps:
             self._publish_state()
@@ -394,6 +455,29 @@ class LegPlantNode(GpclegNode):
         self._begin_wait()
         self._wait_since = time.monotonic()
         self._publish_state()
+
+    # ---- paced ---------------------------------------------------------------------------
+    def _arm_pace(self, wait_s: float) -> None:
+        """Fire the one-shot pace timer in ``wait_s`` (rounded up: never early)."""
+        timer = self._pace_timer
+        assert timer is not None
+        timer.timer_period_ns = max(1000, math.ceil(wait_s * 1e9))
+        timer.reset()
+
+    def _on_pace_timer(self) -> None:
+        timer = self._pace_timer
+        assert timer is not None and self.pacer is not None
+        timer.cancel()
+        if not self._pace_pending or self.finished:
+            return
+        # Checked again: the timer may fire a little early for the perf_counter schedule,
+        # and a stall during the wait makes this step late (it may re-anchor).
+        wait = self.pacer.wait_s(self.k + 1, time.perf_counter())
+        if wait > 0.0:
+            self._arm_pace(wait)
+            return
+        self._pace_pending = False
+        self._lockstep_step()
 
     # ---- realtime ------------------------------------------------------------------------
     def _start_realtime(self) -> None:
@@ -413,6 +497,7 @@ class LegPlantNode(GpclegNode):
             self.start_ns = max(self.get_clock().now().nanoseconds, 0)
             self.stamp_ns = self.start_ns
             self._t0_wall = now
+            self.rtf.start(now)
             self.running = True
             self._begin_wait()
             self._publish_state()
@@ -673,9 +758,11 @@ class LegPlantNode(GpclegNode):
         return {"latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
                 "latency_max_ms": float(a.max())}
 
-    def diagnostics_statuses(self) -> list:
+    def diagnostics_statuses(self, now_s: float | None = None) -> list:
+        """The plant's status and one per joint drive; ``now_s``: perf_counter() s of the
+        report (default: now)."""
         dt = self.dt_ns * 1e-9
-        mode = "lockstep" if self.lockstep else "realtime"
+        mode = self.cfg.timing_mode
         waiting = ""
         if self.lockstep and self.running:
             missing = [JOINTS[j] for j in self.expected if not self._fresh[j]]
@@ -709,6 +796,17 @@ class LegPlantNode(GpclegNode):
             "overruns": self.overruns, "rebases": self.rebases, "resends": self.resends,
             "waiting": waiting,
         }
+        now = time.perf_counter() if now_s is None else now_s
+        values.update(self.rtf.values(now, self.k * dt))
+        if self.pacer is not None:
+            # After the end: the lag of the final state (the wall clock runs on).
+            end = now if self._end_wall is None else self._end_wall
+            values.update({
+                "lag_s": self.pacer.lag_s(self.k, end) if self.rtf.started else 0.0,
+                "reanchors": self.pacer.reanchors,
+                "reanchored_s": self.pacer.reanchored_s,
+                "wall_clock_waits": self.wall_clock_waits,
+            })
         values.update(self.guard.values())
         values.update(self.latency_stats())
         values.update(self.run_stats())
@@ -787,7 +885,10 @@ class LegPlantNode(GpclegNode):
 
     def publish_diagnostics(self) -> None:
         stamp = self.stamp_ns if self.lockstep else max(self.get_clock().now().nanoseconds, 0)
-        self._diag_pub.publish(cv.diagnostic_array(stamp, self.diagnostics_statuses()))
+        now = time.perf_counter()
+        self._diag_pub.publish(cv.diagnostic_array(stamp, self.diagnostics_statuses(now)))
+        # The real-time factor's next period starts at this report.
+        self.rtf.mark(now, self.k * self.dt_ns * 1e-9)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -22,11 +22,16 @@ from gpcleg_ros.nodes.plant_stats import MISS_LOG_MAX_ROWS
 from gpcleg_ros.parameters import (ParameterError, Spec, boolean, choice, float_list, floating,
                                    integer, string, string_list)
 
-TIMING_MODES = ("realtime", "lockstep")
+#: realtime: a wall-clock timer; lockstep: steps when every expected command arrived;
+#: paced: lockstep's protocol, never faster than the wall clock (leg_plant's docstring).
+TIMING_MODES = ("realtime", "lockstep", "paced")
+#: paced: a step at most this far behind its wall-clock schedule keeps the schedule (the plant
+#: catches up); a later one re-anchors it there (PacedSchedule in plant_stats.py), s.
+PACED_CATCH_UP_S = 0.02
 #: What a command from another writer than the pinned one does to its joint (writer pinning,
 #: nodes/pinned_input.py): refused and reported only, or also the joint to its safe state.
 FOREIGN_WRITER_ACTIONS = ("refuse", "safe")
-#: writer_pinning: auto = on in realtime, off in lockstep.
+#: writer_pinning: auto = on in realtime, off in lockstep and paced.
 WRITER_PINNING = ("auto", "on", "off")
 #: Commands beyond this multiple of the drive's range (peak torque or voltage limit) are
 #: treated as faults and rejected; up to it they are accepted and the drive saturates them.
@@ -89,6 +94,7 @@ class LegPlantConfig:
     knee_command_writers: tuple[str, ...] = ()
     foreign_writer_action: str = "refuse"
     stamp_tolerance_s: float = 1.0
+    paced_catch_up_s: float = PACED_CATCH_UP_S
 
 
 def leg_plant_specs() -> list[Spec]:
@@ -96,9 +102,10 @@ def leg_plant_specs() -> list[Spec]:
     specs = [
         Spec("rate_hz", 100.0, "control rate: one integration period dt = 1/rate_hz per state",
              floating(gt=0.0, le=100000.0), unit="Hz", read_only=True),
-        Spec("timing_mode", "realtime", "realtime (wall-clock timer) or lockstep (publishes "
-             "/clock, steps when every expected command arrived)", choice(TIMING_MODES),
-             read_only=True),
+        Spec("timing_mode", "realtime", "realtime (wall-clock timer), lockstep (publishes "
+             "/clock, steps when every expected command arrived) or paced (lockstep, and "
+             "never faster than the wall clock: same messages, watchable live)",
+             choice(TIMING_MODES), read_only=True),
         Spec("command_mode", "torque", "command meaning: torque (current-controlled drive, "
              "N m) or voltage (winding voltage, V)", choice([m.value for m in DriveMode]),
              read_only=True),
@@ -126,12 +133,19 @@ def leg_plant_specs() -> list[Spec]:
              floating(gt=0.0), unit="s", read_only=True),
         Spec("max_duration_s", 0.0, "stop stepping at this simulated time (0 = run forever)",
              floating(ge=0.0), unit="s", read_only=True),
-        Spec("lockstep_resend_s", 1.0, "lockstep: re-publish the current /clock and state after "
-             "this wall time without progress", floating(gt=0.0), unit="s", read_only=True),
-        Spec("clock_every_n_steps", 1, "lockstep: publish /clock every n-th step only (fewer "
-             "callbacks per step at high rates; the gait reference's horizon_s must then exceed "
-             "the longest controller horizon by n/rate_hz)", integer(ge=1, le=1000),
+        Spec("lockstep_resend_s", 1.0, "lockstep, paced: re-publish the current /clock and "
+             "state after this wall time without progress", floating(gt=0.0), unit="s",
+             read_only=True),
+        Spec("clock_every_n_steps", 1, "lockstep, paced: publish /clock every n-th step only "
+             "(fewer callbacks per step at high rates; the gait reference's horizon_s must then "
+             "exceed the longest controller horizon by n/rate_hz)", integer(ge=1, le=1000),
              unit="steps", read_only=True),
+        Spec("paced_catch_up_s", PACED_CATCH_UP_S, "paced: a step at most this far behind "
+             "its wall-clock schedule keeps the schedule (the plant runs faster than 1x until "
+             "it is back on time); a later one (a machine stall) re-anchors the schedule at "
+             "that step, so simulated time stays behind by the stall and the run goes on at "
+             "1x (0 = re-anchor after any late step; large = always catch up)",
+             floating(ge=0.0, le=3600.0), unit="s", read_only=True),
         Spec("miss_log_path", "", "realtime: write the time window of every missed step of "
              "the run statistics to this CSV file when the node is destroyed (empty = off; "
              f"at most {MISS_LOG_MAX_ROWS} rows are kept)", string(), read_only=True),
@@ -171,9 +185,10 @@ def leg_plant_specs() -> list[Spec]:
         for joint in JOINTS
     ] + [
         Spec("writer_pinning", "auto", "pin this input to one writer (nodes/pinned_input.py): "
-             "on, off, or auto = on in realtime, off in lockstep (a lockstep study runs "
-             "isolated, and pinning costs it ~half its speed: a second reader and a doorbell "
-             "callback per message)", choice(WRITER_PINNING), read_only=True),
+             "on, off, or auto = on in realtime, off in lockstep and paced (a lockstep or "
+             "paced run is isolated, and pinning costs it ~half its speed: a second reader and "
+             "a doorbell callback per message)",
+             choice(WRITER_PINNING), read_only=True),
         Spec("foreign_writer_action", "refuse", "a command from another writer than the "
              "pinned one: refuse (refused, counted, reported) or safe (also the joint to its "
              "safe state while the foreign writer publishes, recovering as after a watchdog "

@@ -1,8 +1,9 @@
-"""leg_plant's run statistics: the duration histogram and the miss log's format.
+"""leg_plant's run statistics: the duration histogram, the miss log's format, the real-time
+factor, and the wall-clock schedule of the paced timing mode.
 
 Bookkeeping with no rclpy, apart from the node so that leg_plant.py holds the node's
 behaviour (the node keeps the counters; the module docstring of leg_plant says what they
-measure); leg_plant re-exports every name here.
+measure); leg_plant re-exports every name here. Wall times are ``time.perf_counter()`` s.
 """
 
 from __future__ import annotations
@@ -120,3 +121,101 @@ def write_miss_log_csv(path: str, log: Sequence[float], dropped: int) -> int:
         if dropped:
             f.write(f"# {dropped} later misses not kept\n")
     return rows
+
+
+class RealTimeFactor:
+    """Simulated time advanced per wall second, over the last report period and overall.
+
+    ``start`` at the first state, ``stop`` when the run ends (its figures then stay those of
+    the run), ``mark`` at each published report: the period figure runs from the last mark.
+    """
+
+    def __init__(self) -> None:
+        self.started = False
+        self._t0_wall = self._t0_sim = 0.0
+        self._mark_wall = self._mark_sim = 0.0
+        self._stop_wall: float | None = None
+        self._last = 0.0                  # the period figure of the latest report
+
+    def start(self, wall_s: float, sim_s: float = 0.0) -> None:
+        self.started = True
+        self._t0_wall = self._mark_wall = wall_s
+        self._t0_sim = self._mark_sim = sim_s
+        self._stop_wall = None
+
+    def stop(self, wall_s: float) -> None:
+        if self.started and self._stop_wall is None:
+            self._stop_wall = wall_s
+
+    def _wall(self, wall_s: float) -> float:
+        return wall_s if self._stop_wall is None else min(wall_s, self._stop_wall)
+
+    def values(self, wall_s: float, sim_s: float) -> dict[str, float]:
+        """``real_time_factor`` (since the last mark; the previous figure when no wall time
+        has passed since, e.g. after the run stopped) and ``real_time_factor_overall``."""
+        if not self.started:
+            return {"real_time_factor": 0.0, "real_time_factor_overall": 0.0}
+        wall = self._wall(wall_s)
+        d_wall = wall - self._mark_wall
+        period = (sim_s - self._mark_sim) / d_wall if d_wall > 0.0 else self._last
+        total = wall - self._t0_wall
+        return {"real_time_factor": period,
+                "real_time_factor_overall": (sim_s - self._t0_sim) / total if total > 0.0
+                else 0.0}
+
+    def mark(self, wall_s: float, sim_s: float) -> None:
+        """A report went out with ``values(wall_s, sim_s)``: the next period starts here."""
+        if not self.started:
+            return
+        wall = self._wall(wall_s)
+        if wall > self._mark_wall:
+            self._last = (sim_s - self._mark_sim) / (wall - self._mark_wall)
+            self._mark_wall, self._mark_sim = wall, sim_s
+
+
+class PacedSchedule:
+    """The wall-clock floor of the paced timing mode: state k may not be published before
+    ``anchor_s + k * period_s``, where ``anchor_s`` starts as ``start_s``, the wall time of
+    state 0.
+
+    After a late step the plant either catches up with the schedule (runs faster than 1x,
+    as fast as its commands come, until it is on time again) or re-anchors it (the lag
+    stays). A step at most ``catch_up_s`` late keeps the schedule: timer latency (0.05-3 ms
+    measured here) and short hiccups then cost no simulated time, and no-one watching sees
+    the few milliseconds of faster running. A later step (a machine stall, 5-150 ms on this
+    VM) re-anchors the schedule at itself: simulated time stays behind by the stall and the
+    run goes on at 1x. Someone watching a live plot sees a pause and then the same motion at
+    the same speed, not a fast-forward burst after each stall. ``lag_s`` says how far
+    behind the wall clock the run is; ``reanchors`` counts those stalls.
+    """
+
+    def __init__(self, period_s: float, catch_up_s: float) -> None:
+        self.period_s = period_s
+        self.catch_up_s = catch_up_s
+        self.start_s = 0.0                # wall time of state 0
+        self.anchor_s = 0.0               # when state 0 would be due on the current schedule
+        self.reanchors = 0
+        self.reanchored_s = 0.0           # wall time given up by the re-anchors
+
+    def start(self, now_s: float) -> None:
+        self.start_s = self.anchor_s = now_s
+
+    def due_s(self, k: int) -> float:
+        """Wall time from which state k may be published."""
+        return self.anchor_s + k * self.period_s
+
+    def wait_s(self, k: int, now_s: float) -> float:
+        """Wall time to wait before state k may be published; 0.0 = now. A step later than
+        ``catch_up_s`` re-anchors the schedule at ``now_s`` first."""
+        late = now_s - self.due_s(k)
+        if late < 0.0:
+            return -late
+        if late > self.catch_up_s:
+            self.anchor_s += late
+            self.reanchored_s += late
+            self.reanchors += 1
+        return 0.0
+
+    def lag_s(self, k: int, now_s: float) -> float:
+        """How far state k's simulated time is behind the wall time since state 0, s."""
+        return now_s - self.start_s - k * self.period_s

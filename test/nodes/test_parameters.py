@@ -74,7 +74,7 @@ def test_checks_convert_and_state_rules() -> None:
                                               r"rate_hz = 3 must be < 2"),
     (PidControllerNode, dict(kp=-1.0), r"'kp' = -1.0 is invalid"),
     (LegPlantNode, dict(timing_mode="fast"), r"'timing_mode' = 'fast' is invalid: must be one "
-                                             r"of \['realtime', 'lockstep'\]"),
+                                             r"of \['realtime', 'lockstep', 'paced'\]"),
     (LegPlantNode, dict(rate_hz=0.0), r"'rate_hz' = 0.0 is invalid"),
     (LegPlantNode, dict(rate_hz=300.0), r"'rate_hz' = 300.0 is invalid: 1/rate_hz must be a "
                                         r"whole number of ns"),
