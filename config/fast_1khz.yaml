@@ -146,3 +146,10 @@ identifier:
     regularization: 0.0
     cutoff_hz: 0.0                 # 0 = the core default (8 Hz)
     shutdown_when_done: true
+
+bag_recorder:
+  ros__parameters:
+    # What the experiment records; the output directory is given per run (-p output:=DIR).
+    storage: mcap
+    queue_depth: 5000              # covers a start-up at 1 kHz /joint_states with margin
+    flush_period_s: 0.5            # bounds what a SIGKILL loses

@@ -230,13 +230,16 @@ def test_shipped_configs_start_every_node_without_refusal(files_context, tmp_pat
          for j in ("hip", "knee")]
     for n in nodes:
         assert n.params_file_warnings == [], (n.get_name(), n.params_file_warnings)
-    # the recorder has no section in any shipped file: reported, not refused
+    # the recorder has a section in the base configs; the lockstep overlay alone has none:
+    # reported, not refused
     rec = _bag(tmp_path)(c)
-    (warning,) = rec.params_file_warnings
-    assert warning.startswith("no section for 'bag_recorder' in ")
-    assert "leg_plant" in warning and "gpc_knee" in warning and warning.endswith(
-        "running on defaults" + (" and the '/**' section" if files[0] != "lockstep.yaml"
-                                 else ""))
+    if files[0] != "lockstep.yaml":
+        assert rec.params_file_warnings == []
+        assert rec.get_parameter("queue_depth").value == 5000
+    else:
+        (warning,) = rec.params_file_warnings
+        assert warning.startswith("no section for 'bag_recorder' in ")
+        assert "leg_plant" in warning and warning.endswith("running on defaults")
 
 
 def test_typo_section_warns_and_the_name_gives_the_joint(files_context, tmp_path,
@@ -253,7 +256,7 @@ def test_typo_section_warns_and_the_name_gives_the_joint(files_context, tmp_path
     (warning,) = node.params_file_warnings
     assert warning.startswith(f"no section for 'gpc_knee' in {path} (sections: /**, leg_plant, "
                               "gait_reference, gpc_hip, gpc_kne, pid_hip")
-    assert "pid_knee, identifier; nearest: 'gpc_kne'" in warning
+    assert "identifier, bag_recorder; nearest: 'gpc_kne'" in warning
     assert warning.endswith("running on defaults and the '/**' section")
     assert "no section for 'gpc_knee'" in capfd.readouterr().err  # logged as a WARN
 
