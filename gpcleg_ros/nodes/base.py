@@ -23,7 +23,7 @@ What rclpy does on its own, and why each is changed here (issue 12, with the rea
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import ParameterNotDeclaredException
@@ -41,6 +41,14 @@ FROZEN = {"use_sim_time": "the node's clock (wall or /clock: realtime or lockste
 _UNCHANGED = object()
 
 
+class _Checked(NamedTuple):
+    """A parameter that passed the checks, as the declared type, and the note on a value
+    taken from text ("" when there is none)."""
+
+    param: Parameter
+    note: str = ""
+
+
 class GpclegNode(Node):
     """rclpy's Node with typed, batched run-time parameter sets (see the module docstring).
 
@@ -51,7 +59,6 @@ class GpclegNode(Node):
                  **kwargs: Any) -> None:
         super().__init__(node_name, start_parameter_services=False, **kwargs)
         self._parameter_trial = False
-        self._notes: dict[str, str] = {}  # name -> note on a value taken from text
         if start_parameter_services:
             self._parameter_service = BatchParameterService(self)
 
@@ -64,11 +71,12 @@ class GpclegNode(Node):
             self.get_logger().warning(f"set_parameters refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
-    def _precheck(self, param: Parameter) -> Parameter | SetParametersResult | object:
-        """``param`` coerced to its declared type, a refusal, or _UNCHANGED (the value in
-        force). Undeclared names and deletions pass through to rclpy, which refuses them."""
+    def _precheck(self, param: Parameter) -> _Checked | SetParametersResult | object:
+        """``param`` coerced to its declared type (with the note on a value taken from
+        text), a refusal, or _UNCHANGED (the value in force). Undeclared names and deletions
+        pass through to rclpy, which refuses them."""
         if not self.has_parameter(param.name) or param.type_ == Parameter.Type.NOT_SET:
-            return param
+            return _Checked(param)
         descriptor = self.describe_parameter(param.name)
         declared = Parameter.Type(descriptor.type)
         value = parameters.coerce(param.value, declared)
@@ -92,11 +100,9 @@ class GpclegNode(Node):
             except ParameterError as exc:
                 return self._refused(str(exc))
         if value is param.value:
-            return param
-        note = parameters.text_number_note(param.name, param.value, value)
-        if note:
-            self._notes[param.name] = note
-        return Parameter(param.name, declared, value)
+            return _Checked(param)
+        return _Checked(Parameter(param.name, declared, value),
+                        parameters.text_number_note(param.name, param.value, value))
 
     # ------------------------------------------------------------------ sets
     def set_parameters(self, parameter_list: list[Parameter]) -> list[SetParametersResult]:
@@ -104,7 +110,7 @@ class GpclegNode(Node):
         Exception for an undeclared name), with the checks above and the keys that change
         applied as one atomic change when that is accepted."""
         results: list[SetParametersResult | None] = [None] * len(parameter_list)
-        todo: list[tuple[int, Parameter]] = []
+        todo: list[tuple[int, _Checked]] = []
         for i, p in enumerate(parameter_list):
             r = self._precheck(p)
             if r is _UNCHANGED:
@@ -113,24 +119,23 @@ class GpclegNode(Node):
                 results[i] = r
             else:
                 todo.append((i, r))  # type: ignore[arg-type]
-        if len(todo) > 1 and all(self.has_parameter(p.name) for _, p in todo):
+        if len(todo) > 1 and all(self.has_parameter(c.param.name) for _, c in todo):
             self._parameter_trial = True
             try:
-                together = super().set_parameters_atomically([p for _, p in todo])
+                together = super().set_parameters_atomically([c.param for _, c in todo])
             finally:
                 self._parameter_trial = False
             if together.successful:
-                for i, p in todo:
-                    results[i] = self._noted(p.name, SetParametersResult(successful=True))
+                for i, c in todo:
+                    results[i] = self._noted(c.note, SetParametersResult(successful=True))
                 return results  # type: ignore[return-value]
-        for i, p in todo:
-            results[i] = self._noted(p.name, super().set_parameters([p])[0])
+        for i, c in todo:
+            results[i] = self._noted(c.note, super().set_parameters([c.param])[0])
         return results  # type: ignore[return-value]
 
-    def _noted(self, name: str, result: SetParametersResult) -> SetParametersResult:
+    def _noted(self, note: str, result: SetParametersResult) -> SetParametersResult:
         """``result`` with the note on a value taken from text (ros2cli prints a successful
         set's reason after "Set parameter successful"), logged at INFO when it was set."""
-        note = self._notes.pop(name, "")
         if note and result.successful:
             self.get_logger().info(note)
             result.reason = note
@@ -140,20 +145,21 @@ class GpclegNode(Node):
                                   ) -> SetParametersResult:
         """rclpy's ``set_parameters_atomically`` with the checks above: all or nothing, and
         nothing to do (success) when every value is the one in force."""
-        todo = []
+        todo: list[_Checked] = []
         for p in parameter_list:
             r = self._precheck(p)
             if isinstance(r, SetParametersResult):
                 return r
             if r is not _UNCHANGED:
-                todo.append(r)
+                todo.append(r)  # type: ignore[arg-type]
         if not todo:
             return SetParametersResult(successful=True)
-        result = super().set_parameters_atomically(todo)  # type: ignore[arg-type]
-        notes = [self._noted(p.name, SetParametersResult(successful=result.successful)).reason
-                 for p in todo]
-        if result.successful and any(notes):
-            result.reason = "; ".join(n for n in notes if n)
+        result = super().set_parameters_atomically([c.param for c in todo])
+        notes = [c.note for c in todo if c.note]
+        if result.successful and notes:
+            for note in notes:
+                self.get_logger().info(note)
+            result.reason = "; ".join(notes)
         return result
 
 

@@ -258,3 +258,15 @@ def test_a_plain_p_shadowed_by_a_node_section_is_reported(ros_context, tmp_path)
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_a_refused_set_leaves_no_note_for_the_next(ros_context) -> None:
+    node = GpcControllerNode("gpc_hip", joint="hip", context=ros_context)
+    res = node.set_parameters_atomically([Parameter("lambda", value="1e-4"),
+                                          Parameter("n2", value=15.5)])
+    assert not res.successful and "must be an integer" in res.reason
+    res = node.set_parameters([Parameter("lambda", value=2.0e-4)])[0]
+    assert res.successful and res.reason == ""
+    res = node.set_parameters_atomically([Parameter("lambda", value="3e-4")])
+    assert res.successful and "the text '3e-4' was taken as the number" in res.reason
+    node.destroy_node()
