@@ -768,28 +768,40 @@ def read_command_raw(buf: bytes, joint: str, max_abs: float = math.inf,
     return read_command(decode_joint_state(buf), joint, max_abs, unit)
 
 
-# /clock goes through rclpy both ways: it exists only in lockstep, which has no deadline, and
-# there the library costs ~5 us more per message to write and ~8 us more to read than the
-# hand-written struct calls did (bench_cdr), at most one message per step.
+# /clock: the plant writes one per step in lockstep and paced mode, and gait_reference reads
+# each one. Through rclpy that cost ~7 us more to write and ~10 us more to read than these
+# struct calls (bench_cdr; 6-7 % of a 1 kHz lockstep step), so the 12-byte little-endian form
+# is handled here and anything else (another encoding, a malformed or invalid message) goes
+# to rclpy's deserializer, whose result or refusal is the reference (fuzzed against it).
+_CLOCK_SIZE = len(CDR_LE_HEADER) + _STAMP.size
+
+
 def decode_clock(buf: bytes) -> int:
-    """Serialized rosgraph_msgs/Clock -> integer ns (rclpy's deserializer); MessageError when
-    malformed or not a valid time."""
+    """Serialized rosgraph_msgs/Clock -> integer ns; MessageError when malformed or not a
+    valid time."""
+    if len(buf) == _CLOCK_SIZE and buf[0] == 0 and buf[1] == 1:
+        sec, nanosec = _STAMP.unpack_from(buf, 4)
+        if sec >= 0 and nanosec < NS_PER_S:
+            return sec * NS_PER_S + nanosec
     msg: Clock = _deserialize(buf, Clock, "Clock")  # type: ignore[assignment]
     return time_to_ns(msg.clock, "clock")
 
 
 class RawClockWriter:
-    """A preallocated rosgraph_msgs/Clock, serialized by rclpy on each ``fill`` (a Clock has
-    no padding and a fixed size, so serialize_message writes exactly its 12 bytes)."""
+    """A preallocated serialized rosgraph_msgs/Clock (CDR little endian, 12 bytes: exactly
+    what rclpy's serialize_message writes, tested)."""
 
     def __init__(self) -> None:
-        self.msg = Clock()
-        self.data = serialize_message(self.msg)
+        self.buf = bytearray(CDR_LE_HEADER + bytes(_STAMP.size))
+        self.data = bytes(self.buf)
 
     def fill(self, stamp_ns: int) -> bytes:
         """Set the stamp (ns, MessageError when it is not a valid Time); the bytes to publish."""
-        ns_to_time(stamp_ns, self.msg.clock)
-        self.data = serialize_message(self.msg)
+        sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
+        if stamp_ns < 0 or sec > _MAX_INT32:
+            ns_to_time(stamp_ns)  # raises the MessageError naming the rule
+        _STAMP.pack_into(self.buf, 4, sec, nanosec)
+        self.data = bytes(self.buf)
         return self.data
 
 

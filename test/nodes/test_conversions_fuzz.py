@@ -3,8 +3,7 @@
 What stays hand-written, and why, is in docs/HANDWRITTEN.md (figures: bench/bench_cdr.py).
 
 Encoders (``encode_joint_state``, ``encode_trajectory`` and the in-place writers
-``RawJointStateWriter``, ``RawCommandWriter``, ``RawTrajectoryWriter``; ``RawClockWriter``, now
-rclpy's, for its exact length): the bytes equal rosbags' ``serialize_cdr`` exactly (zeroed
+``RawJointStateWriter``, ``RawCommandWriter``, ``RawTrajectoryWriter``, ``RawClockWriter``): the bytes equal rosbags' ``serialize_cdr`` exactly (zeroed
 padding, exact length) and rclpy's ``serialize_message`` at every byte rclpy defines. Fast-CDR
 leaves alignment padding uninitialised and appends spare bytes, so the bytes of rclpy's output
 that ``deserialize_message`` ignores (found by changing each one and decoding again) and the
@@ -317,10 +316,11 @@ def test_raw_command_writer_byte_for_byte(joint, fills) -> None:
 @FUZZ
 @given(stamp=stamps_ns)
 def test_clock_writer_is_exact(stamp) -> None:
-    """rclpy writes /clock now; its 12 bytes must stay exact (rosbags refuses more than 3
-    spare bytes when the analysis reads a bag)."""
+    """/clock's 12 bytes are exactly both libraries' (rosbags refuses more than 3 spare bytes
+    when the analysis reads a bag; a Clock has no padding, so rclpy's are all defined)."""
     data = cv.RawClockWriter().fill(stamp)
     assert data == rosbags_bytes("clock", stamp_ns=stamp)
+    assert data == serialize_message(Clock(clock=cv.ns_to_time(stamp)))
     assert cv.decode_clock(data) == stamp
 
 
