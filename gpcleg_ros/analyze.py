@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -75,10 +74,8 @@ def main(args: Sequence[str] | None = None) -> int:
         signals = ShutdownSignals().install()
         return _analyze(opts)
     except KeyboardInterrupt:
-        signum = signal.Signals(signals.signum if signals is not None and signals.signum
-                                else signal.SIGINT)
-        print(f"analyze: interrupted by {signum.name}", file=sys.stderr, flush=True)
-        return 128 + signum  # common.interrupted_exit_code
+        from gpcleg_ros.nodes.common import report_interrupt
+        return report_interrupt("analyze", signals)
     finally:
         if signals is not None:
             signals.uninstall()

@@ -22,7 +22,6 @@ import json
 import os
 import shlex
 import shutil
-import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -285,12 +284,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         signals = ShutdownSignals().install()
         return _study(args, argv, signals, where)
     except KeyboardInterrupt:
-        signum = signal.Signals(signals.signum if signals is not None and signals.signum
-                                else signal.SIGINT)
+        from gpcleg_ros.nodes.common import report_interrupt
         left = f"; partial output in {where['out']}" if where["out"] is not None else ""
-        print(f"experiment: interrupted by {signum.name} during {where['step']}{left}",
-              file=sys.stderr, flush=True)
-        return 128 + signum  # common.interrupted_exit_code
+        return report_interrupt("experiment", signals, f" during {where['step']}{left}")
     finally:
         if signals is not None:
             signals.uninstall()

@@ -58,7 +58,7 @@ class ParameterError(ValueError):
 def _show(value: Any) -> str:
     if hasattr(value, "tolist"):
         value = value.tolist()
-    if isinstance(value, (list, tuple)) or type(value).__name__ == "array":
+    if _is_array(value):
         return repr(list(value))
     return repr(value)
 
@@ -386,7 +386,7 @@ def type_rule(value: Any, ros_type: Parameter.Type) -> str | None:
     rule = f"must be {_article(TYPE_NAMES[ros_type])}; got " + \
         (_article(TYPE_NAMES[got]) if got is not None else "a list of mixed types")
     texts = [value] if isinstance(value, str) else \
-        [v for v in value if isinstance(v, str)] if isinstance(value, (list, tuple)) else []
+        [v for v in value if isinstance(v, str)] if _is_array(value) else []
     numeric = ros_type in (Parameter.Type.DOUBLE, Parameter.Type.INTEGER,
                            Parameter.Type.DOUBLE_ARRAY, Parameter.Type.INTEGER_ARRAY)
     if numeric and texts and all(_NUMBER_TEXT.fullmatch(t) for t in texts):
@@ -523,19 +523,20 @@ class RuntimeUpdater:
     the names that changed. It must build whatever the new values imply *before* switching to
     it (for example construct the new controller, then swap it in), and raise ``ValueError``
     (any subclass) to refuse; its text becomes the refusal reason. Parameters not in
-    ``specs`` (``use_sim_time`` and others rclpy owns) pass through unless listed in
-    ``frozen``, which are refused at run time with a reason. A set to the value already in
+    ``specs`` (``use_sim_time`` and others rclpy owns) pass through: what may not change at
+    run time among them is refused by the node's typed set (nodes/base.py ``FROZEN``), which
+    also runs the type, read-only and rule checks first; the checks here are the same rules
+    for a set that reaches rclpy another way. A set to the value already in
     force (after conversion: 100 and 100.0 are the same) changes nothing: not passed to
     ``apply`` as changed, and when nothing else changed ``apply`` is not called at all.
     """
 
     def __init__(self, node: Node, specs: Iterable[Spec], values: Mapping[str, Any],
-                 apply: Apply, frozen: Mapping[str, str] | None = None) -> None:
+                 apply: Apply) -> None:
         self._node = node
         self._specs = specs_by_name(specs)
         self._values = dict(values)
         self._apply = apply
-        self._frozen = dict(frozen or {})
         self.refusals = 0
         self.last_refusal = ""
         node.add_on_set_parameters_callback(self._on_set)
@@ -557,25 +558,19 @@ class RuntimeUpdater:
         self._node.get_logger().warning(f"set_parameters refused: {reason}")
         return SetParametersResult(successful=False, reason=reason)
 
-    _refuse = refuse
-
     def _on_set(self, params: list[Parameter]) -> SetParametersResult:
         new = dict(self._values)
         changed: set[str] = set()
         for p in params:
-            if p.name in self._frozen and not same_value(p.value,
-                                                     self._node.get_parameter(p.name).value):
-                return self._refuse(f"parameter '{p.name}' cannot change at run time: "
-                                    f"{self._frozen[p.name]}")
             spec = self._specs.get(p.name)
             if spec is None:
                 continue
             if spec.read_only:
-                return self._refuse(f"parameter '{p.name}' is read-only (set it at start-up)")
+                return self.refuse(f"parameter '{p.name}' is read-only (set it at start-up)")
             try:
                 new[p.name] = spec.validate(p.value)
             except ParameterError as exc:
-                return self._refuse(str(exc))
+                return self.refuse(str(exc))
             if p.name in self._values and new[p.name] == self._values[p.name]:
                 continue  # the value already in force (after conversion): nothing changes
             changed.add(p.name)
@@ -584,9 +579,9 @@ class RuntimeUpdater:
         try:
             self._apply(new, frozenset(changed))
         except ValueError as exc:
-            return self._refuse(str(exc))
+            return self.refuse(str(exc))
         except Exception as exc:  # noqa: BLE001 - a set must never end the node (MemoryError...)
-            return self._refuse(f"{', '.join(sorted(changed))}: the change failed with "
+            return self.refuse(f"{', '.join(sorted(changed))}: the change failed with "
                                 f"{type(exc).__name__}: {exc}; nothing changed")
         self._values = new
         return SetParametersResult(successful=True)
@@ -828,7 +823,8 @@ def shadowed_overrides(node: Node, sections: Sequence[ParamsSection]) -> list[st
             if key in file_wild and _loosely_equal(file_wild[key], value):
                 continue  # the file's own wildcard value, not a -p
             final = overrides.get(key)
-            if final is None or _loosely_equal(final.value, value) or key not in file_exact:
+            # both read by rcl: compared as values (the loose compare is for YAML's reading)
+            if final is None or same_value(final.value, value) or key not in file_exact:
                 continue
             sec = file_exact[key]
             out.append(f"-p {key}:={value!r} is not in force: section '{sec.name}' of "

@@ -37,7 +37,7 @@ from typing import Any
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.context import Context
-from rclpy.executors import (Executor, ExternalShutdownException, MultiThreadedExecutor,
+from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                              SingleThreadedExecutor)
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -241,6 +241,15 @@ def interrupted_exit_code(signum: int | None) -> int:
     return 128 + int(signum if signum is not None else signal.SIGINT)
 
 
+def report_interrupt(prog: str, signals: ShutdownSignals | None, detail: str = "") -> int:
+    """An offline tool interrupted by a signal: one line on stderr naming the signal (and
+    ``detail``), and the exit code (interrupted_exit_code; SIGINT when none was recorded)."""
+    signum = signal.Signals(signals.signum if signals is not None and signals.signum
+                            else signal.SIGINT)
+    print(f"{prog}: interrupted by {signum.name}{detail}", file=sys.stderr, flush=True)
+    return interrupted_exit_code(signum)
+
+
 #: A repeated SIGINT/SIGTERM ends the process at once (skipping the rest of the cleanup) only
 #: this long after the first: closer together they are one stop request delivered twice (a
 #: terminal's Ctrl-C reaches the whole foreground process group, and a launcher that
@@ -440,6 +449,17 @@ class _Deferred:
         self._signals.interruptible = self._before
 
 
+class _Stopper:
+    """The stop future of one spin_until_shutdown call, completed by :meth:`finish`."""
+
+    def __init__(self) -> None:
+        self.future = Future()
+
+    def finish(self, *_: object) -> None:
+        if not self.future.done():
+            self.future.set_result(None)
+
+
 def spin_until_shutdown(executor, future: Future | None = None,
                         context: Context | None = None, *,
                         signals: ShutdownSignals | None = None) -> None:
@@ -460,16 +480,14 @@ def spin_until_shutdown(executor, future: Future | None = None,
     is fast: it runs in a thread, watched from here and shut down on the stop.
     """
     ctx = context or rclpy.get_default_context()
-    stop = Future()
-
-    def finish(*_: object) -> None:
-        if not stop.done():
-            stop.set_result(None)
-
+    stopper = _Stopper()
+    stop, finish = stopper.future, stopper.finish
     sources = [f for f in (future, signals.stop if signals is not None else None)
                if f is not None]
     for f in sources:
         f.add_done_callback(finish)
+    # A bound method: the context holds it weakly and drops it when this call's stopper
+    # goes, so a context spun many times does not collect callbacks.
     ctx.on_shutdown(finish)
     try:
         if isinstance(executor, MultiThreadedExecutor):
@@ -479,19 +497,15 @@ def spin_until_shutdown(executor, future: Future | None = None,
                 time.sleep(0.02)
             executor.shutdown()
             thread.join(timeout=5.0)
-        elif not isinstance(executor, Executor):
+        else:
             # EventsExecutor (C++): ONE spin_until_future_complete call for the whole run.
             # Its event loop then never returns to Python between events, as spin_once does
             # after each one: 10 to 30 % less CPU per lockstep step at 1 kHz, measured. One
             # call, not a loop of short ones: each call leaves about 30 bytes behind in this
             # rclpy (measured: +20 KiB/min per process with a 0.1 s timeout), and a realtime
             # run must not grow. The stop future's done callback (added by the executor) stops
-            # its event queue, from whichever thread completes it.
-            while ctx.ok() and not stop.done():
-                executor.spin_until_future_complete(stop, timeout_sec=SPIN_CHECK_S)
-        else:
-            # SingleThreadedExecutor: its spin_until_future_complete wakes it (a guard
-            # condition) when the future completes, from whichever thread.
+            # its event queue, from whichever thread completes it. SingleThreadedExecutor: its
+            # spin_until_future_complete wakes it (a guard condition) the same way.
             while ctx.ok() and not stop.done():
                 executor.spin_until_future_complete(stop, timeout_sec=SPIN_CHECK_S)
     finally:

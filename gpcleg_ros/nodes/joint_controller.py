@@ -135,9 +135,7 @@ class JointControllerNode(GpclegNode):
         self.voltage_mode = self.common.command_mode == DriveMode.VOLTAGE.value
         self._motor = self.common.motor   # read-only parameters: fixed for the node's life
         self.controller: JointController = self._build(values)
-        self._updater = RuntimeUpdater(
-            self, self._specs, values, self._apply_runtime,
-            frozen={"use_sim_time": "the timing mode (lockstep or realtime) is fixed at start"})
+        self._updater = RuntimeUpdater(self, self._specs, values, self._apply_runtime)
 
         # State of the loop.
         # The per-step topics go serialized (conversions: the CDR fast path).
