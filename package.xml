@@ -21,7 +21,9 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- rosbags (bag writing and reading) is not in rosdep: `pip install rosbags` (README). -->
+  <exec_depend>python3-ruamel.yaml</exec_depend>
+  <!-- rosbags and mcap (bag writing, reading, recovery) are not in rosdep:
+       `pip install rosbags mcap` (README). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>

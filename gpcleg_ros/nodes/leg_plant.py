@@ -247,6 +247,7 @@ class LegPlantNode(GpclegNode):
         self._end_wall: float | None = None  # perf_counter() s when max_duration_s stopped it
         self.wall_clock_waits = 0         # paced: steps held back by the wall clock
         self._pace_pending = False        # paced: every command is in, the step waits
+        self._pace_since = 0.0            # paced: time.monotonic() s when that wait began
 
         self._clock_pub = self.create_publisher(Clock, common.CLOCK_TOPIC, common.CLOCK_QOS) \
             if self.lockstep else None
@@ -398,8 +399,11 @@ class LegPlantNode(GpclegNode):
             return
         if self._pace_pending:
             # paced: waiting for the wall clock, not for a message; a re-send would only
-            # add duplicate answers to the command streams.
+            # add duplicate answers to the command streams. A wait far longer than any the
+            # schedule asks for means the one-shot timer was lost: take the step now.
             self._seen_progress = self._progress
+            if time.monotonic() - self._pace_since > self.cfg.lockstep_resend_s:
+                self._on_pace_timer()
             return
         if self._progress == self._seen_progress:
             for pin in self._pins.values():
@@ -440,6 +444,7 @@ class LegPlantNode(GpclegNode):
                 # still that of the published t_k (reports, a re-send).
                 self.wall_clock_waits += 1
                 self._pace_pending = True
+                self._pace_since = time.monotonic()
                 self._arm_pace(wait)
                 return
         self._lockstep_step()
