@@ -21,7 +21,6 @@ any other type is refused with a message naming the type received (:func:`type_r
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import difflib
 import math
@@ -719,57 +718,12 @@ def params_files_in_args(args: Sequence[str] | None) -> list[str]:
     return out
 
 
-_RCL: Any = None
+def _rcl_ctypes() -> Any:
+    """gpcleg_ros.rcl_ctypes, once rclpy has loaded librcl (it binds rclpy's copy)."""
+    import rclpy.impl.implementation_singleton  # noqa: F401  (loads rcl first)
 
-
-def _rcl_lib() -> Any:
-    """librcl as rclpy loaded it, with the two calls used here bound (rcl_ctypes)."""
-    global _RCL
-    if _RCL is None:
-        import rclpy.impl.implementation_singleton  # noqa: F401  (loads rcl first)
-
-        from gpcleg_ros.rcl_ctypes import Allocator, loaded_library
-        rcl = loaded_library("rcl")
-        rcl.rcl_arguments_get_param_files_count.argtypes = [ctypes.c_void_p]
-        rcl.rcl_arguments_get_param_files_count.restype = ctypes.c_int
-        rcl.rcl_arguments_get_param_files.argtypes = [
-            ctypes.c_void_p, Allocator, ctypes.POINTER(ctypes.POINTER(ctypes.c_void_p))]
-        rcl.rcl_arguments_get_param_files.restype = ctypes.c_int
-        _RCL = rcl
-    return _RCL
-
-
-def context_params_files(context: Any) -> list[str]:
-    """The ``--params-file`` paths given to ``rclpy.init(args=..., context=context)``.
-
-    rclpy keeps no copy of the arguments (``Context`` has none, ``Context.init`` hands them
-    to rcl), and its C extension exposes no accessor, so this asks rcl itself through its
-    public C API: ``rcl_arguments_get_param_files`` on the context's global arguments.
-    ``context.handle.pointer`` is the ``rcl_context_t *`` and ``global_arguments`` is that
-    struct's first member (rcl/context.h), so the pointer is also the ``rcl_arguments_t *``.
-    Raises OSError/AttributeError/RuntimeError when that is not possible (the caller then
-    checks what it can without the files)."""
-    from gpcleg_ros.rcl_ctypes import default_allocator
-    rcl = _rcl_lib()
-    handle = context.handle
-    if handle is None:
-        raise RuntimeError("context is not initialised")
-    with handle:
-        ptr = handle.pointer
-        n = rcl.rcl_arguments_get_param_files_count(ptr)
-        if n <= 0:
-            return []
-        alloc = default_allocator()
-        files = ctypes.POINTER(ctypes.c_void_p)()
-        if rcl.rcl_arguments_get_param_files(ptr, alloc, ctypes.byref(files)) != 0:
-            raise RuntimeError("rcl_arguments_get_param_files failed")
-    free = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(alloc.deallocate)
-    out = []
-    for i in range(n):
-        out.append(ctypes.string_at(files[i]).decode())
-        free(files[i], alloc.state)
-    free(ctypes.cast(files, ctypes.c_void_p), alloc.state)
-    return out
+    from gpcleg_ros import rcl_ctypes
+    return rcl_ctypes
 
 
 def _loosely_equal(a: Any, b: Any) -> bool:
@@ -797,11 +751,8 @@ def shadowed_overrides(node: Node, sections: Sequence[ParamsSection]) -> list[st
     node's section comes later and wins over the ``-p``. ``-p <node>:name:=value`` joins the
     node's entry after the file and wins. ``sections``: those of the node's files (to tell a
     ``-p`` from a file's own ``/**`` value)."""
-    from gpcleg_ros.rcl_ctypes import param_overrides
     try:
-        handle = node.context.handle
-        with handle:
-            merged = param_overrides(handle.pointer)  # rcl_context_t * = its arguments
+        merged = _rcl_ctypes().context_param_overrides(node.context)
     except (OSError, AttributeError, RuntimeError, TypeError):
         return []  # nothing to compare with: no warning rather than a wrong one
     fqn = node.get_fully_qualified_name()
@@ -851,7 +802,8 @@ def check_parameter_files(node: Node, own: Iterable[str], known: Iterable[str], 
 
     ``own``: the names the node declares; ``known``: every parameter name of every node of
     the package (rclpy's own are added to both). The files are those of the context
-    (``rclpy.init(args=...)``, see :func:`context_params_files`) when ``use_global_arguments``,
+    (``rclpy.init(args=...)``, see ``rcl_ctypes.context_params_files``) when
+    ``use_global_arguments``,
     then the node's ``cli_args`` (the constructor's), unless ``files`` is given.
 
     - a key in a section that names this node exactly (``gpc_hip``, ``/gpc_hip``,
@@ -876,7 +828,7 @@ def check_parameter_files(node: Node, own: Iterable[str], known: Iterable[str], 
         files = []
         if use_global_arguments:
             try:
-                files += context_params_files(node.context)
+                files += _rcl_ctypes().context_params_files(node.context)
             except (OSError, AttributeError, RuntimeError, ValueError) as exc:
                 node.get_logger().warning(
                     f"cannot read the --params-file list of the context ({exc}): parameter "

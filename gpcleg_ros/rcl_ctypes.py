@@ -2,17 +2,21 @@
 
 rclpy 7.1.6 (the Jazzy wheels) does not expose three things the package needs: the
 publisher's GID of each message (``nodes/pinned_input.py``), the ``--params-file`` list of a
-context (``parameters.context_params_files``) and the merged parameter overrides in rcl's
-order (``parameters.shadowed_overrides``). All are public rcl C API; this module binds the
+context (:func:`context_params_files`) and the merged parameter overrides in rcl's order
+(:func:`context_param_overrides`, for ``parameters.shadowed_overrides``). All are public rcl C API; this module binds the
 libraries rclpy itself loaded (not other copies on the library path) and the structures those
 calls take, laid out as in Jazzy's rcutils/allocator.h, rcutils/types/uint8_array.h,
 rcutils/types/string_array.h and rcl_yaml_param_parser/types.h.
-No rclpy import: the callers load rclpy first.
+No rclpy import: the callers load rclpy first (``loaded_library`` finds rclpy's copies).
 """
 
 from __future__ import annotations
 
 import ctypes
+from collections.abc import Callable
+from typing import TypeVar
+
+T = TypeVar("T")
 
 
 class Allocator(ctypes.Structure):
@@ -128,30 +132,93 @@ class Params(ctypes.Structure):
                 ("allocator", Allocator)]
 
 
-def param_overrides(arguments: int) -> list[tuple[str, list[tuple[str, object]]]]:
-    """The parameter overrides of an ``rcl_arguments_t *`` (every ``--params-file`` and
-    ``-p``, merged as rcl merges them): ``[(node name, [(parameter, value), ...]), ...]`` in
-    rcl's order, which is the order in which rclpy applies them to a node."""
-    rcl = loaded_library("rcl")
-    fn = rcl.rcl_arguments_get_param_overrides
-    fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(Params))]
-    fn.restype = ctypes.c_int
-    out = ctypes.POINTER(Params)()
-    if fn(arguments, ctypes.byref(out)) != 0:
-        raise RuntimeError("rcl_arguments_get_param_overrides failed")
-    if not out:
-        return []
-    try:
-        p = out[0]
-        result = []
-        for i in range(p.num_nodes):
-            node = p.params[i]
-            result.append((p.node_names[i].decode(),
-                           [(node.parameter_names[j].decode(), node.parameter_values[j].value())
-                            for j in range(node.num_params)]))
-        return result
-    finally:
+_RCL_ARGS: ctypes.CDLL | None = None
+
+
+def _rcl_arguments_calls() -> ctypes.CDLL:
+    """librcl with the three rcl_arguments_* calls used here bound, once."""
+    global _RCL_ARGS
+    if _RCL_ARGS is None:
+        rcl = loaded_library("rcl")
+        rcl.rcl_arguments_get_param_files_count.argtypes = [ctypes.c_void_p]
+        rcl.rcl_arguments_get_param_files_count.restype = ctypes.c_int
+        rcl.rcl_arguments_get_param_files.argtypes = [
+            ctypes.c_void_p, Allocator, ctypes.POINTER(ctypes.POINTER(ctypes.c_void_p))]
+        rcl.rcl_arguments_get_param_files.restype = ctypes.c_int
+        rcl.rcl_arguments_get_param_overrides.argtypes = [
+            ctypes.c_void_p, ctypes.POINTER(ctypes.POINTER(Params))]
+        rcl.rcl_arguments_get_param_overrides.restype = ctypes.c_int
         fini = loaded_library("rcl_yaml_param_parser").rcl_yaml_node_struct_fini
         fini.argtypes = [ctypes.POINTER(Params)]
         fini.restype = None
-        fini(out)
+        _RCL_ARGS = rcl
+    return _RCL_ARGS
+
+
+def _with_arguments(context: object, read: Callable[[int], T]) -> T:
+    """``read(rcl_arguments_t *)`` on a context's global arguments. ``context.handle.pointer``
+    is the ``rcl_context_t *``, and ``global_arguments`` is that struct's first member
+    (rcl/context.h), so the pointer is also the ``rcl_arguments_t *``. RuntimeError when the
+    context is not initialised."""
+    handle = getattr(context, "handle", None)
+    if handle is None:
+        raise RuntimeError("context is not initialised")
+    with handle:
+        return read(handle.pointer)
+
+
+def context_params_files(context: object) -> list[str]:
+    """The ``--params-file`` paths given to ``rclpy.init(args=..., context=context)``.
+
+    rclpy keeps no copy of the arguments (``Context`` has none, ``Context.init`` hands them
+    to rcl), and its C extension exposes no accessor, so this asks rcl itself through its
+    public C API: ``rcl_arguments_get_param_files``. Raises OSError/AttributeError/
+    RuntimeError when that is not possible (the caller then checks what it can without)."""
+    rcl = _rcl_arguments_calls()
+
+    def read(ptr: int) -> list[str]:
+        n = rcl.rcl_arguments_get_param_files_count(ptr)
+        if n <= 0:
+            return []
+        alloc = default_allocator()
+        files = ctypes.POINTER(ctypes.c_void_p)()
+        if rcl.rcl_arguments_get_param_files(ptr, alloc, ctypes.byref(files)) != 0:
+            raise RuntimeError("rcl_arguments_get_param_files failed")
+        free = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(alloc.deallocate)
+        out = []
+        for i in range(n):
+            out.append(ctypes.string_at(files[i]).decode())
+            free(files[i], alloc.state)
+        free(ctypes.cast(files, ctypes.c_void_p), alloc.state)
+        return out
+
+    return _with_arguments(context, read)
+
+
+def context_param_overrides(context: object) -> list[tuple[str, list[tuple[str, object]]]]:
+    """The parameter overrides of a context's arguments (every ``--params-file`` and ``-p``
+    given to ``rclpy.init``, merged as rcl merges them): ``[(node name, [(parameter,
+    value), ...]), ...]`` in rcl's order, which is the order in which rclpy applies them to a
+    node (``rcl_arguments_get_param_overrides``)."""
+    rcl = _rcl_arguments_calls()
+
+    def read(ptr: int) -> list[tuple[str, list[tuple[str, object]]]]:
+        out = ctypes.POINTER(Params)()
+        if rcl.rcl_arguments_get_param_overrides(ptr, ctypes.byref(out)) != 0:
+            raise RuntimeError("rcl_arguments_get_param_overrides failed")
+        if not out:
+            return []
+        try:
+            p = out[0]
+            result = []
+            for i in range(p.num_nodes):
+                node = p.params[i]
+                result.append((p.node_names[i].decode(),
+                               [(node.parameter_names[j].decode(),
+                                 node.parameter_values[j].value())
+                                for j in range(node.num_params)]))
+            return result
+        finally:
+            loaded_library("rcl_yaml_param_parser").rcl_yaml_node_struct_fini(out)
+
+    return _with_arguments(context, read)
