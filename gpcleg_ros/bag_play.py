@@ -21,71 +21,17 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import (
-    DurabilityPolicy,
-    HistoryPolicy,
-    LivelinessPolicy,
     QoSProfile,
-    ReliabilityPolicy,
 )
-from rosbags.interfaces import Qos, QosTime
 
+from gpcleg_ros.bag_qos import DEFAULT_DEPTH, import_message_class, playback_qos  # noqa: F401  (DEFAULT_DEPTH: re-exported)
 from gpcleg_ros.bagio import open_bag
-from gpcleg_ros.nodes.bag_recorder import import_message_class
-
-#: rosbag2's default publisher offer (Rosbag2QoS{} = rclcpp::QoS(rmw_qos_profile_default.depth)):
-#: keep last 10, reliable, volatile. Also the depth of every adapted offer (default_history()).
-DEFAULT_DEPTH = 10
-
-# Durations rosbag2 reads as infinite (rosbag2_storage/qos.cpp): RMW_DURATION_INFINITE and the
-# values Foxy's rmw implementations wrote for it.
-_INFINITE = {(9223372036, 854775807), (2147483647, 4294967295), (2147483647, 2147483647)}
-
-
-def _duration(t: QosTime) -> Duration:
-    """A recorded (sec, nsec) as an rclpy Duration; infinite as 0 (rmw's "default", which
-    every DDS takes as infinite for deadline, lifespan and liveliness lease)."""
-    ns = int(t.sec) * 1_000_000_000 + int(t.nsec)
-    return Duration() if (int(t.sec), int(t.nsec)) in _INFINITE or ns >= 2**63 - 1 \
-        else Duration(nanoseconds=ns)
-
-
-def _same_offer(a: Qos, b: Qos) -> bool:
-    # rosbag2's all_profiles_effectively_same: history and lifespan are local, not compared.
-    return (a.reliability == b.reliability and a.durability == b.durability
-            and a.deadline == b.deadline and a.liveliness == b.liveliness
-            and a.liveliness_lease_duration == b.liveliness_lease_duration)
-
-
-def playback_qos(profiles: Sequence[Qos]) -> QoSProfile:
-    """The QoS to republish a topic with, from the profiles its publishers offered when it was
-    recorded (rosbag2's ``Rosbag2QoS::adapt_offer_to_recorded_offers``):
-
-    - none recorded: rosbag2's default, keep last 10, reliable, volatile;
-    - all the same in what decides compatibility (reliability, durability, deadline,
-      liveliness and its lease): that profile, with keep last 10 (rosbag2 replaces the history:
-      endpoint QoS has none, Fast DDS reports history unknown, depth 0);
-    - mixed: the default (so transient local only if every publisher offered it).
-    """
-    if not profiles or not all(_same_offer(profiles[0], p) for p in profiles[1:]):
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=DEFAULT_DEPTH,
-                          reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE)
-    p = profiles[0]
-    return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=DEFAULT_DEPTH,
-        reliability=ReliabilityPolicy(p.reliability.value),
-        durability=DurabilityPolicy(p.durability.value),
-        deadline=_duration(p.deadline), lifespan=_duration(p.lifespan),
-        liveliness=LivelinessPolicy(p.liveliness.value),
-        liveliness_lease_duration=_duration(p.liveliness_lease_duration),
-        avoid_ros_namespace_conventions=bool(p.avoid_ros_namespace_conventions))
 
 
 class BagPlayer:

@@ -250,18 +250,10 @@ def test_flush_chunks_are_readable_after_close(tmp_path):
 
 
 def _latched_qos():
-    from rosbags.interfaces import (
-        Qos,
-        QosDurability,
-        QosHistory,
-        QosLiveliness,
-        QosReliability,
-        QosTime,
-    )
+    from rosbags.interfaces import QosDurability
 
-    inf = QosTime(9223372036, 854775807)
-    return Qos(QosHistory.UNKNOWN, 0, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
-               inf, inf, QosLiveliness.AUTOMATIC, inf, False)
+    from gpcleg_ros.bag_qos import endpoint_offer
+    return endpoint_offer(durability=QosDurability.TRANSIENT_LOCAL)
 
 
 @pytest.mark.parametrize("storage", STORAGES)

@@ -64,7 +64,6 @@ done (the subscriptions may hold messages already). After SIGKILL the bag has no
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from collections.abc import Sequence
@@ -77,15 +76,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rosbags.interfaces import (
-    Qos,
-    QosDurability,
-    QosHistory,
-    QosLiveliness,
-    QosReliability,
-    QosTime,
-)
 
+from gpcleg_ros.bag_qos import import_message_class, to_bag_qos
 from gpcleg_ros.bagio import (
     STANDARD_TOPIC_TYPES,
     BagError,
@@ -93,11 +85,15 @@ from gpcleg_ros.bagio import (
     jazzy_typestore,
 )
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.bag_recorder_params import (  # noqa: F401  (the names: re-exported)
+    DEFAULT_QUEUE_DEPTH,
+    DEFAULT_TOPICS,
+    PARAMETER_NAMES,
+    RELIABILITY_CHOICES,
+    bag_recorder_specs,
+)
 from gpcleg_ros.nodes.base import GpclegNode
 from gpcleg_ros.nodes.guard import CallbackGuard
-from gpcleg_ros.nodes.bag_recorder_params import (  # noqa: F401  (the names: re-exported)
-    DEFAULT_QUEUE_DEPTH, DEFAULT_TOPICS, PARAMETER_NAMES, RELIABILITY_CHOICES,
-    bag_recorder_specs)
 from gpcleg_ros.parameters import ParameterError, declare
 
 #: The project's publisher QoS per standard topic (nodes/common.py): what to subscribe with
@@ -111,41 +107,6 @@ PROJECT_QOS: dict[str, QoSProfile] = {
     common.command_topic("hip"): common.COMMAND_QOS,
     common.command_topic("knee"): common.COMMAND_QOS,
 }
-
-
-def import_message_class(msgtype: str) -> Any:
-    """``"pkg/msg/Type"`` to the rclpy message class; ValueError names the type."""
-    parts = msgtype.split("/")
-    if len(parts) != 3 or parts[1] != "msg":
-        raise ValueError(f"message type {msgtype!r}: expected 'package/msg/Type'")
-    try:
-        return getattr(importlib.import_module(f"{parts[0]}.msg"), parts[2])
-    except (ImportError, AttributeError) as err:
-        raise ValueError(f"message type {msgtype!r} is not importable here: {err}") from None
-
-
-def _qos_time(d: Any) -> QosTime:
-    # rosbag2 Jazzy writes the endpoint's rmw_time_t as is: the infinite duration reported for
-    # discovered endpoints (RMW_DURATION_INFINITE, 2**63 - 1 ns) becomes sec 9223372036,
-    # nsec 854775807.
-    return QosTime(*divmod(int(d.nanoseconds), 1_000_000_000))
-
-
-def to_bag_qos(profile: QoSProfile) -> Qos:
-    """An rclpy QoS profile (e.g. a publisher's ``TopicEndpointInfo.qos_profile``) as
-    rosbags' ``Qos`` for ``offered_qos_profiles``: every policy as given, durations split into
-    (sec, nsec) as rosbag2 Jazzy writes them."""
-    return Qos(
-        history=QosHistory(int(profile.history)),
-        depth=int(profile.depth),
-        reliability=QosReliability(int(profile.reliability)),
-        durability=QosDurability(int(profile.durability)),
-        deadline=_qos_time(profile.deadline),
-        lifespan=_qos_time(profile.lifespan),
-        liveliness=QosLiveliness(int(profile.liveliness)),
-        liveliness_lease_duration=_qos_time(profile.liveliness_lease_duration),
-        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions),
-    )
 
 
 def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:

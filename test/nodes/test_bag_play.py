@@ -17,19 +17,13 @@ import yaml
 from mcap.reader import make_reader
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
-from rosbags.interfaces import (
-    Qos,
-    QosDurability,
-    QosHistory,
-    QosLiveliness,
-    QosReliability,
-    QosTime,
-)
+from rosbags.interfaces import QosDurability, QosReliability, QosTime
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from gpcleg_ros import bagio
-from gpcleg_ros.bag_play import DEFAULT_DEPTH, BagPlayer, playback_qos
+from gpcleg_ros.bag_play import BagPlayer
+from gpcleg_ros.bag_qos import DEFAULT_DEPTH, INFINITE, endpoint_offer, playback_qos
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.bag_recorder import BagRecorderNode
@@ -37,13 +31,8 @@ from gpcleg_ros.nodes.gait_reference import GaitReferenceNode
 from gpcleg_ros.nodes.gpc_controller import GpcControllerNode
 from gpcleg_ros.nodes.leg_plant import LegPlantNode
 
-INF = QosTime(9223372036, 854775807)  # RMW_DURATION_INFINITE as rosbag2 Jazzy writes it
-
-
-def _qos(reliability=QosReliability.RELIABLE, durability=QosDurability.VOLATILE,
-         deadline=INF) -> Qos:
-    return Qos(QosHistory.UNKNOWN, 0, reliability, durability, deadline, INF,
-               QosLiveliness.AUTOMATIC, INF, False)
+INF = INFINITE  # RMW_DURATION_INFINITE as rosbag2 Jazzy writes it
+_qos = endpoint_offer
 
 
 def _name(policy) -> str:
