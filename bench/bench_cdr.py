@@ -42,8 +42,9 @@ of bytes in), so they can replace one another:
 Messages: the plant's ``/joint_states`` (2 joints, position/velocity/effort), a controller's
 ``/<joint>/command`` (1 joint, effort only), ``/clock``, ``/gait_reference`` with 33 points
 (paper config: 10 Hz, 0.5 s ahead) and 53 points (fast_1khz: 2 Hz, 1 s ahead), and a
-``DiagnosticArray`` shaped like the plant's (3 statuses, 32 + 2 x 22 key/values; no
-hand-written path exists for it). The budget section adds up what each node does per 1 kHz
+``DiagnosticArray`` shaped like the plant's (3 statuses, 32 + 2 x 22 key/values; encoded
+from the report's values: ``hand`` = ``encode_diagnostic_array``, ``rclpy`` = KeyValue
+message objects and ``serialize_message``, issue 14). The budget section adds up what each node does per 1 kHz
 period (1000 us): the plant publishes one state and reads two commands, each controller reads
 one state and publishes one command.
 """
@@ -206,22 +207,25 @@ def set_stamp(stamp: object, ns: int) -> None:
     stamp.sec, stamp.nanosec = divmod(ns, cv.NS_PER_S)
 
 
-def plant_like_diagnostics() -> DiagnosticArray:
-    """A DiagnosticArray with the plant's shape: one plant status, one per joint drive."""
+def plant_like_report() -> list[cv.Status]:
+    """A report with the plant's shape: one plant status, one per joint drive."""
     rng = np.random.default_rng(1)
-    plant = {f"plant_value_{i:02d}": float(rng.normal()) for i in range(24)}
+    plant: dict[str, object] = {f"plant_value_{i:02d}": float(rng.normal()) for i in range(24)}
     plant.update(mode="realtime", command_mode="torque", rate_hz=1000.0, steps=123456,
                  step_misses=321, waiting="", callback_errors=0, latency_p99_ms=1.23)
-    statuses = [cv.diagnostic_status("leg_plant: plant", cv.OK, "running (realtime)", plant,
-                                     hardware_id="leg_plant")]
+    statuses = [cv.Status("leg_plant: plant", cv.OK, "running (realtime)", plant, "leg_plant")]
     for joint in JOINTS:
         vals: dict[str, object] = {f"drive_value_{i:02d}": int(rng.integers(0, 10**6))
                                    for i in range(16)}
         vals.update(expected=True, safe_state=False, command=float(rng.normal()),
                     command_unit="N m", last_rejection="", pinned_writer="gpc_" + joint)
-        statuses.append(cv.diagnostic_status(f"leg_plant: {joint} drive", cv.OK, "driven",
-                                             vals, hardware_id=joint))
-    return cv.diagnostic_array(T0_NS, statuses)
+        statuses.append(cv.Status(f"leg_plant: {joint} drive", cv.OK, "driven", vals, joint))
+    return statuses
+
+
+def plant_like_diagnostics() -> DiagnosticArray:
+    """``plant_like_report`` as a DiagnosticArray message."""
+    return cv.diagnostic_array(T0_NS, [cv.status_message(s) for s in plant_like_report()])
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,8 +407,14 @@ def main() -> None:
         bench(m, "decode", "rosbags call", lambda o=ours_t: ts.deserialize_cdr(
             o[0], "trajectory_msgs/msg/JointTrajectory"))
 
-    # ---- DiagnosticArray: /diagnostics (every node, 1 Hz; library only) --------------------
+    # ---- DiagnosticArray: /diagnostics (every node, 1 Hz) -----------------------------------
+    # Encode from the report's values (what a node holds) to bytes: the hand-written encoder,
+    # or KeyValue message objects and serialize_message (what publish(msg) did before).
     m = "DiagnosticArray, plant-like (/diagnostics)"
+    report_ = plant_like_report()
+    bench(m, "encode", "hand", lambda: cv.encode_diagnostic_array(T0_NS, report_))
+    bench(m, "encode", "rclpy", lambda: serialize_message(cv.diagnostic_array(
+        T0_NS, [cv.status_message(s) for s in report_])))
     diag = plant_like_diagnostics()
     bench(m, "encode", "rclpy call", lambda: serialize_message(diag))
     rdiag = rb.diagnostics(diag)

@@ -36,11 +36,12 @@ import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -57,6 +58,7 @@ ERROR = 2
 STALE = 3
 _LEVELS = {OK: DiagnosticStatus.OK, WARN: DiagnosticStatus.WARN,
            ERROR: DiagnosticStatus.ERROR, STALE: DiagnosticStatus.STALE}
+_LEVEL_BYTE = {k: bytes([k]) for k in _LEVELS}
 
 
 class MessageError(ValueError):
@@ -722,6 +724,7 @@ class _Template:
 
 
 _STAMP = struct.Struct("<iI")
+_U32 = struct.Struct("<I")
 
 
 class RawJointStateReader(JointStateReader):
@@ -1057,19 +1060,41 @@ def _format_value(v: object) -> str:
     return str(v)
 
 
+class Status(NamedTuple):
+    """One diagnostic status before it becomes a message: what the nodes build each report.
+
+    ``values`` are formatted as KeyValue strings (floats to 6 digits) by ``status_message``
+    and ``encode_diagnostic_array`` alike."""
+
+    name: str
+    level: int
+    message: str
+    values: Mapping[str, object]
+    hardware_id: str = ""
+
+
+def _checked_level(level: int) -> int:
+    if level not in _LEVELS:
+        raise MessageError(f"diagnostic level = {level!r} must be one of {sorted(_LEVELS)}")
+    return level
+
+
+def status_message(status: Status) -> DiagnosticStatus:
+    """``status`` as a diagnostic_msgs/DiagnosticStatus."""
+    st = DiagnosticStatus()
+    st.level = _LEVELS[_checked_level(status.level)]
+    st.name = str(status.name)
+    st.message = str(status.message)
+    st.hardware_id = str(status.hardware_id)
+    st.values = [KeyValue(key=str(k), value=_format_value(v)) for k, v in status.values.items()]
+    return st
+
+
 def diagnostic_status(name: str, level: int, message: str,
                       values: Mapping[str, object] | None = None,
                       hardware_id: str = "") -> DiagnosticStatus:
     """A DiagnosticStatus with ``values`` formatted as KeyValue strings (floats to 6 digits)."""
-    if level not in _LEVELS:
-        raise MessageError(f"diagnostic level = {level!r} must be one of {sorted(_LEVELS)}")
-    st = DiagnosticStatus()
-    st.level = _LEVELS[level]
-    st.name = str(name)
-    st.message = str(message)
-    st.hardware_id = str(hardware_id)
-    st.values = [KeyValue(key=str(k), value=_format_value(v)) for k, v in (values or {}).items()]
-    return st
+    return status_message(Status(name, level, message, values or {}, hardware_id))
 
 
 def diagnostic_array(stamp_ns: int, statuses: Sequence[DiagnosticStatus]) -> DiagnosticArray:
@@ -1078,6 +1103,70 @@ def diagnostic_array(stamp_ns: int, statuses: Sequence[DiagnosticStatus]) -> Dia
     ns_to_time(stamp_ns, arr.header.stamp)
     arr.status = list(statuses)
     return arr
+
+
+_ZEROS = bytes(3)
+#: Encoded CDR strings (length, UTF-8, NUL) of diagnostic keys: the same few hundred keys
+#: every report. Bounded: once full, new keys are encoded every time.
+_KEY_CACHE: dict[str, bytes] = {}
+_KEY_CACHE_MAX = 4096
+
+
+def _cdr_string(text: str) -> bytes:
+    """``text`` as a CDR string without its alignment: uint32 length (with the NUL), UTF-8,
+    NUL. MessageError for what CDR strings cannot hold (rclpy cuts at a NUL and cannot
+    encode a lone surrogate)."""
+    if "\x00" in text:
+        raise MessageError(f"string {text!r} contains NUL, which CDR strings cannot hold")
+    try:
+        data = text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise MessageError(f"string {text!r} is not encodable as UTF-8 ({exc})") from None
+    return _U32.pack(len(data) + 1) + data + b"\x00"
+
+
+def encode_diagnostic_array(stamp_ns: int, statuses: Sequence[Status]) -> bytes:
+    """``statuses`` as a serialized diagnostic_msgs/DiagnosticArray stamped ``stamp_ns``, with
+    zeroed padding (byte for byte what rosbags writes; rclpy reads it back as
+    ``diagnostic_array(stamp_ns, [status_message(s) ...])``).
+
+    Hand-written because the plant's 3-status, ~60-value report cost ~0.3 ms through message
+    objects and rclpy's publish, in the slack of a 1 ms period (docs/HANDWRITTEN.md,
+    bench/bench_cdr.py). MessageError for a bad level or a string CDR cannot hold."""
+    t = ns_to_time(stamp_ns)
+    parts: list[bytes] = [CDR_LE_HEADER, _STAMP.pack(t.sec, t.nanosec)]
+    off = 8          # bytes after the CDR origin (byte 4); header.stamp is 8 bytes
+    cache = _KEY_CACHE
+
+    def put(data: bytes) -> None:   # a uint32-aligned item
+        nonlocal off
+        pad = -off % 4
+        if pad:
+            parts.append(_ZEROS[:pad])
+        parts.append(data)
+        off += pad + len(data)
+
+    def key(text: str) -> None:
+        data = cache.get(text)
+        if data is None:
+            data = _cdr_string(text)
+            if len(cache) < _KEY_CACHE_MAX:
+                cache[text] = data
+        put(data)
+
+    put(_cdr_string(""))                    # header.frame_id
+    put(_U32.pack(len(statuses)))
+    for st in statuses:
+        parts.append(_LEVEL_BYTE[_checked_level(st.level)])
+        off += 1
+        key(str(st.name))
+        put(_cdr_string(str(st.message)))
+        key(str(st.hardware_id))
+        put(_U32.pack(len(st.values)))
+        for k, v in st.values.items():
+            key(str(k))
+            put(_cdr_string(_format_value(v)))
+    return b"".join(parts)
 
 
 def diagnostic_values(status: DiagnosticStatus) -> dict[str, str]:

@@ -97,7 +97,7 @@ class FourierTrajectory:
         try:
             a, b = np.asarray(self.a_rad_s, float), np.asarray(self.b_rad_s, float)
         except ValueError:  # ragged rows
-            raise ExcitationError(f"FourierTrajectory a_rad_s / b_rad_s: must both be (2, N) "
+            raise ExcitationError("FourierTrajectory a_rad_s / b_rad_s: must both be (2, N) "
                                   "numbers, N >= 1") from None
         if a.ndim != 2 or a.shape[0] != 2 or a.shape[1] < 1 or a.shape != b.shape:
             raise ExcitationError(f"FourierTrajectory a_rad_s {a.shape} / b_rad_s {b.shape}: "

@@ -19,6 +19,9 @@ What rclpy does on its own, and why each is changed here (issue 12, with the rea
   combination (a new N1 before its N2) could be refused. Here the keys that change are first
   tried as one atomic change (one design); only when that is refused are they set one by
   one, as rclpy does, each with its own result.
+
+Every node also fills numpy's small-block cache once per process at construction
+(``numpy_cache``), so its memory does not grow for minutes (issue 14).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
 
 from gpcleg_ros import parameters
+from gpcleg_ros.nodes import numpy_cache
 from gpcleg_ros.parameters import ParameterError
 
 #: Refused at run time when they change (a set to the value in force is accepted).
@@ -58,6 +62,8 @@ class GpclegNode(Node):
     def __init__(self, node_name: str, *, start_parameter_services: bool = True,
                  **kwargs: Any) -> None:
         super().__init__(node_name, start_parameter_services=False, **kwargs)
+        # Memory flat from the first step on (numpy_cache.py, issue 14).
+        numpy_cache.fill()
         self._parameter_trial = False
         if start_parameter_services:
             self._parameter_service = BatchParameterService(self)

@@ -73,6 +73,20 @@ REFERENCE_QOS = _qos(1, DurabilityPolicy.TRANSIENT_LOCAL)
 DIAGNOSTICS_QOS = _qos(10)
 
 EXECUTORS = ("events", "single", "multi")
+
+#: Where in its period each node's periodic report goes out while realtime stepping runs, as
+#: a fraction of the period (issue 14): the plant's, the hip's and the knee's reports fall in
+#: different control periods in one process or several, instead of all in the period their
+#: 1 Hz timers fire in. Keyed to the state stamps, which every node shares.
+REPORT_PHASE = {"plant": 0.0, "hip": 0.25, "knee": 0.5}
+
+
+def report_slot(stamp_ns: int, dt_ns: int, period_s: float, phase: float) -> bool:
+    """True when the state stamped ``stamp_ns`` (a grid of ``dt_ns``) opens the period in
+    which a report every ``period_s`` s at ``phase`` (fraction, REPORT_PHASE) goes out."""
+    n = max(1, round(period_s * 1e9 / dt_ns))
+    return (stamp_ns // dt_ns) % n == int(phase * n) % n
+
 #: EventsExecutor: a safety re-check of the context this often (normally the shutdown itself
 #: ends the spin at once).
 SPIN_CHECK_S = 3600.0

@@ -164,12 +164,16 @@ class GaitReferenceNode(GpclegNode):
         else:
             now = self.get_clock().now().nanoseconds
             self.origin_ns = (now // self._spacing_ns) * self._spacing_ns
-            self._timer = common.steady_timer(self, 1.0 / cfg.publish_rate_hz,
+            # Twice the publish rate: references on even ticks, a due report on odd ones, so
+            # the two never come in one control period (issue 14).
+            self._tick = 0
+            self._timer = common.steady_timer(self, 0.5 / cfg.publish_rate_hz,
                                               self.guard.wrap("publish timer", self._on_timer))
             self.publish_for(now)
+        self._diag_due = False
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
                                                self.guard.wrap("diagnostics timer",
-                                                               self.publish_diagnostics))
+                                                               self._on_diag_timer))
 
     # -- grid sampling ---------------------------------------------------------------------
     def _block(self, b: int) -> tuple[np.ndarray, np.ndarray]:
@@ -232,17 +236,28 @@ class GaitReferenceNode(GpclegNode):
             self.publish_for(now_ns)
 
     def _on_timer(self) -> None:
-        self.publish_for(self.get_clock().now().nanoseconds)
+        self._tick += 1
+        if self._tick % 2 == 0:
+            self.publish_for(self.get_clock().now().nanoseconds)
+        elif self._diag_due:
+            self.publish_diagnostics()
+
+    def _on_diag_timer(self) -> None:
+        if self.lockstep:
+            self.publish_diagnostics()
+        else:
+            self._diag_due = True
 
     # -- diagnostics -----------------------------------------------------------------------
     def publish_diagnostics(self) -> None:
+        self._diag_due = False
         now = self.get_clock().now().nanoseconds
         ahead = (self.coverage_end_ns - now) * 1e-9 if self.coverage_end_ns is not None else 0.0
         level = cv.OK if ahead >= self.cfg.horizon_s or self.lockstep else cv.WARN
         message = "publishing" if level == cv.OK else "coverage ahead below horizon_s"
         if self.guard.active():
             level, message = cv.ERROR, f"callback error: {self.guard.last_error}; {message}"
-        st = cv.diagnostic_status(
+        st = cv.Status(
             f"{self.get_name()}: gait reference", level, message,
             {"mode": "lockstep" if self.lockstep else "realtime",
              "source": self.gait.source, "published": self.published,
@@ -251,8 +266,8 @@ class GaitReferenceNode(GpclegNode):
              "coverage_ahead_s": ahead, "horizon_s": self.cfg.horizon_s,
              "last_publish_cost_ms": self._last_cost_s * 1e3,
              "max_publish_cost_ms": self._max_cost_s * 1e3, **self.guard.values()},
-            hardware_id="gait_reference")
-        self._diag_pub.publish(cv.diagnostic_array(max(now, 0), [st]))
+            "gait_reference")
+        self._diag_pub.publish(cv.encode_diagnostic_array(max(now, 0), [st]))
 
 
 def main(args: list[str] | None = None) -> int:

@@ -264,8 +264,9 @@ class IdentifierNode(GpclegNode):
         if self.guard.active():
             level, message = cv.ERROR, f"callback error: {self.guard.last_error}; {message}"
         values.update(self.guard.values())
-        status = cv.diagnostic_status(f"{self.get_name()}: identification", level, message, values)
-        self._diag_pub.publish(cv.diagnostic_array(self.get_clock().now().nanoseconds, [status]))
+        status = cv.Status(f"{self.get_name()}: identification", level, message, values)
+        self._diag_pub.publish(cv.encode_diagnostic_array(
+            max(self.get_clock().now().nanoseconds, 0), [status]))
 
 
 def main(args: list[str] | None = None) -> int:

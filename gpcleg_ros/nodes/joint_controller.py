@@ -715,7 +715,9 @@ class JointControllerNode(GpclegNode):
             self._step_time_max = dt
         if self._ref_backlog is not None or self._ref_ready is not None:
             self._backlog_stage()
-        if self._diag_due:
+        if self._diag_due and common.report_slot(stamp, self._ts_ns,
+                                                 self.common.diagnostics_period_s,
+                                                 common.REPORT_PHASE[self.joint]):
             self.publish_diagnostics()
 
     def _catch_up(self, last: int, stamp: int, y: float) -> None:
@@ -770,6 +772,11 @@ class JointControllerNode(GpclegNode):
         return self.saturated_steps * self.sample_time_s
 
     def diagnostics_status(self):
+        """``diagnostics_report`` as a DiagnosticStatus message."""
+        return cv.status_message(self.diagnostics_report())
+
+    def diagnostics_report(self) -> cv.Status:
+        """The controller's status (one per report)."""
         held_recent = self._held_since_diag
         level = cv.OK
         message = "tracking"
@@ -820,14 +827,15 @@ class JointControllerNode(GpclegNode):
         }
         values.update(self.guard.values())
         values.update(self.controller_summary())
-        return cv.diagnostic_status(f"{self.get_name()}: {self.kind} {self.joint}", level,
-                                    message, values, hardware_id=self.joint)
+        return cv.Status(f"{self.get_name()}: {self.kind} {self.joint}", level, message, values,
+                         self.joint)
 
     def _on_diag_timer(self) -> None:
-        """Periodic report. While realtime stepping runs it goes out right after the next
-        command, in the slack of that period (building and publishing it, ~0.1-0.4 ms, between
-        a state and its command would delay the command); if no state came since the last
-        tick, from here."""
+        """Periodic report. While realtime stepping runs it goes out right after a command in
+        the joint's slot (common.report_slot), in the slack of that period: building and
+        publishing it (~0.1 ms) between a state and its command would delay the command, and
+        in the plant's or the other joint's slot it would add to theirs. If no slot came since
+        the last tick, from here."""
         if self.lockstep or not self._started or self._diag_due:
             self.publish_diagnostics()
         else:
@@ -835,7 +843,7 @@ class JointControllerNode(GpclegNode):
 
     def publish_diagnostics(self) -> None:
         self._diag_due = False
-        st = self.diagnostics_status()
+        st = self.diagnostics_report()
         self._held_since_diag = 0
         now = max(self.get_clock().now().nanoseconds, 0)
-        self._diag_pub.publish(cv.diagnostic_array(now, [st]))
+        self._diag_pub.publish(cv.encode_diagnostic_array(now, [st]))

@@ -274,6 +274,9 @@ class LegPlantNode(GpclegNode):
                 enabled=pinning_on(values["writer_pinning"], self.lockstep))
         self._cmd_subs = [self._pins[j].doorbell for j in self.expected]
         self._diag_due_k = -1             # realtime: a report is due (step it fell due at)
+        self._diag_steps = max(1, round(cfg.diagnostics_period_s * cfg.rate_hz))
+        self._report_cost_s = 0.0         # wall s to build and publish the last report
+        self._report_cost_max_s = 0.0
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
                                                wrap("diagnostics timer", self._on_diag_timer))
         self._pace_timer = None
@@ -550,7 +553,8 @@ class LegPlantNode(GpclegNode):
             return
         self._begin_wait()
         self._publish_state()
-        if self._publish_diag_soon or (self._diag_due_k >= 0 and self.k - self._diag_due_k >= 2):
+        if self._publish_diag_soon or (self._diag_due_k >= 0 and
+                                       self.k - self._diag_due_k >= self._diag_steps + 2):
             self._publish_diag_soon = False
             self._diag_due_k = -1
             self.publish_diagnostics()
@@ -683,7 +687,9 @@ class LegPlantNode(GpclegNode):
         self._have_cmd[j] = True
         if all(self._fresh[i] for i in self.expected):
             self._record_latency()
-            if self._diag_due_k >= 0:
+            if self._diag_due_k >= 0 and common.report_slot(
+                    self.stamp_ns, self.dt_ns, self.cfg.diagnostics_period_s,
+                    common.REPORT_PHASE["plant"]):
                 self._diag_due_k = -1
                 self.publish_diagnostics()
 
@@ -764,6 +770,10 @@ class LegPlantNode(GpclegNode):
                 "latency_max_ms": float(a.max())}
 
     def diagnostics_statuses(self, now_s: float | None = None) -> list:
+        """``diagnostics_report`` as DiagnosticStatus messages."""
+        return [cv.status_message(s) for s in self.diagnostics_report(now_s)]
+
+    def diagnostics_report(self, now_s: float | None = None) -> list[cv.Status]:
         """The plant's status and one per joint drive; ``now_s``: perf_counter() s of the
         report (default: now)."""
         dt = self.dt_ns * 1e-9
@@ -800,6 +810,8 @@ class LegPlantNode(GpclegNode):
             "miss_ratio": self.step_misses / self.k if self.k else 0.0,
             "overruns": self.overruns, "rebases": self.rebases, "resends": self.resends,
             "waiting": waiting,
+            "report_cost_ms": self._report_cost_s * 1e3,
+            "max_report_cost_ms": self._report_cost_max_s * 1e3,
         }
         now = time.perf_counter() if now_s is None else now_s
         values.update(self.rtf.values(now, self.k * dt))
@@ -818,8 +830,7 @@ class LegPlantNode(GpclegNode):
         nj = min(self._jit_n, self._jit.size)
         if nj:
             values["period_jitter_p99_ms"] = float(np.percentile(np.abs(self._jit[:nj]), 99)) * 1e3
-        statuses = [cv.diagnostic_status(f"{self.get_name()}: plant", level, message, values,
-                                         hardware_id="leg_plant")]
+        statuses = [cv.Status(f"{self.get_name()}: plant", level, message, values, "leg_plant")]
         for j, joint in enumerate(JOINTS):
             expected = j in self.expected
             if not expected:
@@ -840,7 +851,7 @@ class LegPlantNode(GpclegNode):
                 jl, jm = cv.WARN, f"commands rejected: {self.last_rejection[j]}"
             else:
                 jl, jm = cv.OK, "driven"
-            statuses.append(cv.diagnostic_status(
+            statuses.append(cv.Status(
                 f"{self.get_name()}: {joint} drive", jl, jm,
                 {"expected": expected, "safe_state": self.safe[j],
                  "command": self.u[j], "command_unit": self._unit,
@@ -855,7 +866,7 @@ class LegPlantNode(GpclegNode):
                  "watchdog_periods": self._watchdog_periods,
                  "saturation_time_s": self.saturated_steps[j] * dt,
                  "at_limit_time_s": self.limit_steps[j] * dt},
-                hardware_id=joint))
+                joint))
         return statuses
 
     def _rejected_recent(self, j: int) -> bool:
@@ -879,9 +890,10 @@ class LegPlantNode(GpclegNode):
 
     def _on_diag_timer(self) -> None:
         """Periodic report. While realtime stepping runs, it is only marked due and goes out
-        in the slack of a period, right after the step's commands arrived (else, after two
-        ticks without them, from the tick): publishing it (~0.3 ms) between a state and its
-        commands would delay them."""
+        in the slack of a period, right after the step's commands arrived, in the plant's
+        slot (common.report_slot; if no slot's commands arrived within a report period, from
+        the tick): publishing it (~0.1 ms) between a state and its commands would delay them,
+        and in the controllers' slots it would delay the next state."""
         if self.running and not self.lockstep:
             if self._diag_due_k < 0:
                 self._diag_due_k = self.k
@@ -891,9 +903,13 @@ class LegPlantNode(GpclegNode):
     def publish_diagnostics(self) -> None:
         stamp = self.stamp_ns if self.lockstep else max(self.get_clock().now().nanoseconds, 0)
         now = time.perf_counter()
-        self._diag_pub.publish(cv.diagnostic_array(stamp, self.diagnostics_statuses(now)))
+        self._diag_pub.publish(cv.encode_diagnostic_array(stamp, self.diagnostics_report(now)))
         # The real-time factor's next period starts at this report.
         self.rtf.mark(now, self.k * self.dt_ns * 1e-9)
+        cost = time.perf_counter() - now
+        self._report_cost_s = cost
+        if cost > self._report_cost_max_s:
+            self._report_cost_max_s = cost
 
 
 def main(args: list[str] | None = None) -> int:

@@ -31,6 +31,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
+from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
@@ -348,6 +349,68 @@ def test_encoders_refuse_strings_cdr_cannot_hold(name: str) -> None:
         cv.RawJointStateWriter(JOINTS, frame_id=name)
     with pytest.raises(cv.MessageError):
         cv.RawTrajectoryWriter([name, "knee"], 2)
+
+
+# ---- encoders: DiagnosticArray -------------------------------------------------------------
+diag_values = st.one_of(floats, st.booleans(), st.integers(-2**70, 2**70), text,
+                        st.lists(floats, max_size=3))
+diag_statuses = st.lists(st.builds(
+    cv.Status, name=text, level=st.sampled_from([cv.OK, cv.WARN, cv.ERROR, cv.STALE]),
+    message=text, values=st.dictionaries(text, diag_values, max_size=5), hardware_id=text),
+    max_size=4)
+
+
+def rosbags_diagnostics(stamp_ns: int, statuses: Sequence[cv.Status]) -> bytes:
+    """rosbags' serialize_cdr of the DiagnosticArray ``status_message`` describes."""
+    ts = _ts()
+    t = ts.types
+    sec, ns = divmod(stamp_ns, 10**9)
+    header = t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](sec=sec, nanosec=ns),
+                                      frame_id="")
+    sts = []
+    for s in statuses:
+        m = cv.status_message(s)
+        sts.append(t["diagnostic_msgs/msg/DiagnosticStatus"](
+            level=int.from_bytes(m.level, "little"), name=m.name, message=m.message,
+            hardware_id=m.hardware_id,
+            values=[t["diagnostic_msgs/msg/KeyValue"](key=kv.key, value=kv.value)
+                    for kv in m.values]))
+    return bytes(ts.serialize_cdr(t["diagnostic_msgs/msg/DiagnosticArray"](header=header,
+                                                                            status=sts),
+                                  "diagnostic_msgs/msg/DiagnosticArray"))
+
+
+@FUZZ
+@given(stamp=stamps_ns, statuses=diag_statuses)
+def test_diagnostics_encoder_byte_for_byte(stamp, statuses) -> None:
+    """The reports the nodes publish raw are the messages they describe: rosbags' bytes
+    exactly, rclpy's at every byte rclpy reads, and rclpy reads back the same message."""
+    data = cv.encode_diagnostic_array(stamp, statuses)
+    assert data == rosbags_diagnostics(stamp, statuses)
+    msg = cv.diagnostic_array(stamp, [cv.status_message(s) for s in statuses])
+    assert_same_as_rclpy(data, serialize_message(msg), DiagnosticArray)
+    assert deserialize_message(data, DiagnosticArray) == msg
+
+
+@pytest.mark.parametrize("field", ["name", "message", "hardware_id", "key", "value"])
+@pytest.mark.parametrize("bad", ["a\x00b", "\ud800"])
+def test_diagnostics_encoder_refuses_strings_cdr_cannot_hold(field: str, bad: str) -> None:
+    f = {"name": "n", "message": "m", "hardware_id": "h"}
+    values: dict[str, object] = {"k": 1.0}
+    if field in f:
+        f[field] = bad
+    elif field == "key":
+        values = {bad: 1.0}
+    else:
+        values = {"k": bad}
+    with pytest.raises(cv.MessageError, match="CDR strings cannot hold|not encodable"):
+        cv.encode_diagnostic_array(0, [cv.Status(f["name"], cv.OK, f["message"], values,
+                                                 f["hardware_id"])])
+
+
+def test_diagnostics_encoder_refuses_a_bad_level() -> None:
+    with pytest.raises(cv.MessageError, match="diagnostic level"):
+        cv.encode_diagnostic_array(0, [cv.Status("n", 7, "m", {})])
 
 
 # ---- encoders: JointTrajectory -------------------------------------------------------------

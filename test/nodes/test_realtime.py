@@ -231,3 +231,52 @@ def test_a_horizon_the_reference_covers_only_at_times_is_refused(graph, P) -> No
     # (0.35 s: inside the least coverage even when the loaded machine delays a publish)
     assert hip.set_parameters([Parameter("n2", value=35)])[0].successful
     assert hip.controller.preview_samples == 35
+
+
+def test_periodic_reports_go_out_in_their_own_slots(graph, P) -> None:
+    """Issue 14: while realtime stepping runs, the plant's, the hip's and the knee's periodic
+    reports go out in their own slots of the report period (common.REPORT_PHASE, counted on
+    the state stamps), so in one process they never share a control period."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from gpcleg_ros.nodes import common
+
+    period_s = 0.2
+    plant = graph.add(LegPlantNode(context=graph.ctx, parameter_overrides=P(
+        timing_mode="realtime", diagnostics_period_s=period_s)))
+    graph.add(GaitReferenceNode(context=graph.ctx, parameter_overrides=P()))
+    for j in JOINTS:
+        graph.add(GpcControllerNode(f"gpc_{j}", joint=j, context=graph.ctx,
+                                    parameter_overrides=P(diagnostics_period_s=period_s)))
+    assert graph.spin_until(lambda: plant.safe == [False, False], 5.0)
+    graph.spin_for(0.5)
+    diags = graph.recorder({"/diagnostics": DiagnosticArray})
+    graph.spin_for(2.5)
+    dt = plant.dt_ns
+    n = round(period_s * 1e9 / dt)
+    offsets: dict[str, list[int]] = {"plant": [], "hip": [], "knee": []}
+    for m in diags.data["/diagnostics"]:
+        name = m.status[0].name
+        who = "plant" if name.endswith(": plant") else name.rsplit(" ", 1)[-1]
+        if who in offsets:
+            # The report's stamp is the node's clock at publication: the state's stamp
+            # plus the latency of its commands, under a period here.
+            slot = int(common.REPORT_PHASE[who] * n)
+            offsets[who].append((cv.time_to_ns(m.header.stamp) // dt - slot) % n)
+    for who, off in offsets.items():
+        assert len(off) >= 8, (who, off)       # 2.5 s at one report per 0.2 s
+        in_slot = sum(o in (0, 1) for o in off)
+        assert in_slot >= 0.75 * len(off), (who, off)
+    # The three slots are distinct periods.
+    assert len({int(common.REPORT_PHASE[w] * n) for w in offsets}) == 3
+
+
+def test_report_slot_is_one_period_per_report() -> None:
+    from gpcleg_ros.nodes import common
+
+    dt = 1_000_000
+    for phase in common.REPORT_PHASE.values():
+        hits = [k for k in range(123_000, 126_000)
+                if common.report_slot(k * dt + 17, dt, 1.0, phase)]
+        assert len(hits) == 3 and hits[1] - hits[0] == 1000 and hits[2] - hits[1] == 1000
+        assert hits[0] % 1000 == int(phase * 1000)
