@@ -137,8 +137,10 @@ def _lockstep(extra: dict[str, Any] | None = None) -> list[Any]:
     return [Parameter(k, value=v) for k, v in params.items()]
 
 
-def identify_phase(config: Path, out: Path, rate_hz: float) -> Any:
-    """Run the identification experiment; returns the finished IdentifierNode."""
+def identify_phase(config: Path, out: Path, rate_hz: float) -> tuple[Any, np.ndarray]:
+    """Run the identification experiment; returns the finished IdentifierNode and the nine
+    parameters of Eq. (7) of the leg the plant ran (its ``leg.*``: what the identification
+    is measured against), shape (9,)."""
     from gpcleg_ros.nodes.identifier import IdentifierNode
     from gpcleg_ros.nodes.leg_plant import LegPlantNode
 
@@ -151,7 +153,7 @@ def identify_phase(config: Path, out: Path, rate_hz: float) -> Any:
              "shutdown_when_done": False}))
         dur = ident.config.duration_s
         phase.spin(ident.done, lambda: f"t = {plant.stamp_ns * 1e-9:5.1f} / {dur:g} s", 600.0)
-        return ident
+        return ident, plant.plant.leg.phi()
     finally:
         phase.close()
 
@@ -310,7 +312,6 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
 
     from gpcleg_ros import analysis, report
     from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S
-    from gpcleg_ros.core.leg import LegParams
 
     try:
         config = resolve_config(args.config)
@@ -339,7 +340,7 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
     print(f"gpcleg_ros experiment: config {config} ({rate_hz:g} Hz), output {out}", flush=True)
 
     print("1/5 identification experiment (lockstep)", flush=True)
-    ident = phase("1/5 identification", identify_phase, config, out, rate_hz)
+    ident, phi_true = phase("1/5 identification", identify_phase, config, out, rate_hz)
     if not ident.done.result():
         print(f"error: {ident.error}", file=sys.stderr)
         return 4
@@ -363,7 +364,6 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
     print("5/5 report", flush=True)
     figs = report.run_figures(runs, out)
     figs.update(identification_figures(ident, out))
-    phi_true = LegParams().phi()
     s1 = ident.stage1
     notes = [
         f"Config {config.name}: {rate_hz:g} Hz; identified model in {model_file.name}.",

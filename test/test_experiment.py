@@ -58,3 +58,26 @@ def test_earlier_run_is_kept_unless_overwrite(study: Path, capsys) -> None:
 def test_too_few_strides_refused(tmp_path: Path, capsys) -> None:
     assert experiment.main(["--output", str(tmp_path), "--strides", "1"]) == 2
     assert "--strides" in capsys.readouterr().err
+
+
+def test_identification_is_measured_against_the_leg_the_plant_ran(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    """Issue 11's report defect: phi_true is the plant's own leg.* (here masses and inertias
+    x 1.3), not the default leg, so the identification error is the real one."""
+    import yaml
+
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "OFF")
+    cfg = yaml.safe_load(experiment.resolve_config("paper_100hz").read_text())
+    heavy = {f"leg.{n}": 1.3 * getattr(LegParams(), n)
+             for n in ("m1_kg", "m2_kg", "I1_kgm2", "I2_kgm2")}
+    cfg.setdefault("leg_plant", {}).setdefault("ros__parameters", {}).update(heavy)
+    path = tmp_path / "heavy.yaml"
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    ident, phi_true = experiment.identify_phase(path, tmp_path, 100.0)
+    assert ident.done.result()
+    want = LegParams(**{k[4:]: v for k, v in heavy.items()}).phi()
+    np.testing.assert_allclose(phi_true, want, rtol=1e-12)
+    assert not np.allclose(phi_true[:5], LegParams().phi()[:5], rtol=0.1)
+    # The inertial and gravity terms (phi 1-5) identified within 5 % of that leg.
+    err = np.abs(ident.stage1.phi[:5] / phi_true[:5] - 1.0)
+    assert err.max() < 0.05, err

@@ -31,7 +31,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import rclpy
@@ -79,6 +79,57 @@ EXECUTORS = ("events", "single", "multi")
 #: different control periods in one process or several, instead of all in the period their
 #: 1 Hz timers fire in. Keyed to the state stamps, which every node shares.
 REPORT_PHASE = {"plant": 0.0, "hip": 0.25, "knee": 0.5}
+
+
+class StagedJob:
+    """A job run in stages, one per ``step()``: a generator that yields between stages, so
+    that work off the control path (a report: statistics, statuses, CDR, publication) spreads
+    over several periods' slack instead of one (issue 14). Records the wall time of the
+    stages (``last_s``: the whole of the last finished job; ``max_stage_s``)."""
+
+    def __init__(self) -> None:
+        self._job: Iterator[None] | None = None
+        self._spent = 0.0
+        self.started_at = 0               # caller's step count when the job started
+        self.last_s = 0.0
+        self.max_stage_s = 0.0
+
+    @property
+    def busy(self) -> bool:
+        return self._job is not None
+
+    def start(self, job: Iterator[None], at: int = 0, run: bool = True) -> None:
+        """Drop any unfinished job and start ``job``; ``run``: its first stage now."""
+        self._job, self._spent, self.started_at = job, 0.0, at
+        if run:
+            self.step()
+
+    def step(self) -> None:
+        """Run the next stage (nothing when idle)."""
+        job = self._job
+        if job is None:
+            return
+        t0 = time.perf_counter()
+        try:
+            next(job)
+            done = False
+        except StopIteration:
+            done = True
+        dt = time.perf_counter() - t0
+        self._spent += dt
+        if dt > self.max_stage_s:
+            self.max_stage_s = dt
+        if done:
+            self._job = None
+            self.last_s = self._spent
+
+    def finish(self) -> None:
+        """Run the remaining stages now."""
+        while self._job is not None:
+            self.step()
+
+    def cancel(self) -> None:
+        self._job = None
 
 
 def report_slot(stamp_ns: int, dt_ns: int, period_s: float, phase: float) -> bool:

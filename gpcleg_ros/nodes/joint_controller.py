@@ -48,7 +48,7 @@ last command); otherwise set_parameters is refused with the reason and nothing c
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -214,6 +214,7 @@ class JointControllerNode(GpclegNode):
         self._state_sub = self._state_pin.doorbell
         self._state_gid: bytes | None = None
         self._diag_due = False
+        self._report = common.StagedJob()   # realtime: a report's stages, one per slack
         self._diag_timer = common.steady_timer(self, self.common.diagnostics_period_s,
                                                wrap("diagnostics timer", self._on_diag_timer))
 
@@ -383,16 +384,20 @@ class JointControllerNode(GpclegNode):
         if seg is not None:
             self._add_segment(seg)
 
-    def _backlog_stage(self) -> None:
-        """One stage of the waiting reference, after a command in this controller's turn."""
+    def _backlog_stage(self) -> bool:
+        """One stage of the waiting reference, after a command in this controller's turn;
+        True when it ran one."""
         if self.answered % 2 != self.joint_index % 2:
-            return
+            return False
         if self._ref_backlog is not None:
             msg, self._ref_backlog = self._ref_backlog, None
             self._ref_ready = self._read_reference(msg)
         elif self._ref_ready is not None:
             seg, self._ref_ready = self._ref_ready, None
             self._add_segment(seg)
+        else:
+            return False
+        return True
 
     def _accept_reference(self, msg: bytes | JointTrajectory) -> None:
         """Read, check and store one reference message (refused: counted and reported)."""
@@ -713,12 +718,16 @@ class JointControllerNode(GpclegNode):
         self._step_time_sum += dt
         if dt > self._step_time_max:
             self._step_time_max = dt
-        if self._ref_backlog is not None or self._ref_ready is not None:
-            self._backlog_stage()
         if self._diag_due and common.report_slot(stamp, self._ts_ns,
                                                  self.common.diagnostics_period_s,
                                                  common.REPORT_PHASE[self.joint]):
-            self.publish_diagnostics()
+            self._diag_due = False
+            self._report.start(self._report_stages(), run=False)
+        # One piece of off-path work per slack: a stage of a waiting reference first (it is
+        # needed for tracking), else a stage of the report.
+        if (self._ref_backlog is None and self._ref_ready is None) or \
+                not self._backlog_stage():
+            self._report.step()
 
     def _catch_up(self, last: int, stamp: int, y: float) -> None:
         """States between ``last`` and ``stamp`` never came (a stall; newest-only reading):
@@ -842,8 +851,18 @@ class JointControllerNode(GpclegNode):
             self._diag_due = True
 
     def publish_diagnostics(self) -> None:
+        """Publish a report now, in one go (an unfinished staged one is dropped)."""
         self._diag_due = False
+        self._report.start(self._report_stages())
+        self._report.finish()
+
+    def _report_stages(self) -> Iterator[None]:
+        """One report, yielding between its stages: status, CDR, publication (in the running
+        1 kHz graph the whole report took ~0.4 ms in one go; realtime runs one stage per
+        slack)."""
         st = self.diagnostics_report()
         self._held_since_diag = 0
-        now = max(self.get_clock().now().nanoseconds, 0)
-        self._diag_pub.publish(cv.encode_diagnostic_array(now, [st]))
+        yield
+        data = cv.encode_diagnostic_array(max(self.get_clock().now().nanoseconds, 0), [st])
+        yield
+        self._diag_pub.publish(data)

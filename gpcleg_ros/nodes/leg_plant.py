@@ -45,7 +45,11 @@ realtime
     executor was busy for a period or more), the missing periods are integrated too, with the
     commands held and counted as misses and overruns: the emulated leg does not pause. A stall
     longer than 0.5 s re-bases the clock instead (counted as a rebase), and the stamps
-    jump over the stall, so they stay on ROS time and the controllers see the gap.
+    jump over the stall, so they stay on ROS time and the controllers see the gap. Only whole
+    periods count: a tick late by most of a period is still in its period. Every
+    ``CLOCK_CHECK_TICKS`` ticks the stamps are compared with the system clock; should it step
+    against the steady clock by more than ``CLOCK_SKEW_S``, they are re-anchored to it
+    (``clock_reanchors``, WARN), so the controllers never see states beyond their tolerance.
 
 Safe state and watchdog (realtime): a joint whose last ``watchdog_periods`` periods brought no
 fresh valid command goes to the safe state: its drive applies 0 V with the windings shorted,
@@ -87,7 +91,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -113,10 +117,15 @@ from gpcleg_ros.nodes.leg_plant_params import (  # noqa: F401
 from gpcleg_ros.nodes.pinned_input import PinnedInput, pinning_on
 from gpcleg_ros.nodes.plant_stats import (  # noqa: F401
     MISS_LOG_HEADER, MISS_LOG_MAX_ROWS, RUN_STATS_SETTLE_S, DurationHistogram, PacedSchedule,
-    RealTimeFactor, run_summary, write_miss_log_csv)
+    RealTimeFactor, run_summary, sample_percentiles, write_miss_log_csv)
 from gpcleg_ros.parameters import ParameterError, RuntimeUpdater, declare
 
 
+#: Realtime: the stamps are compared with the system clock every this many ticks, and
+#: re-anchored to it when they differ by more than CLOCK_SKEW_S (a quarter of the
+#: controllers' default stamp_tolerance_s, 1 s).
+CLOCK_CHECK_TICKS = 100
+CLOCK_SKEW_S = 0.25
 #: A foreign writer's joint status stays ERROR, and a rejected command's WARN, this long after
 #: the last one, s (wall clock): the status says what is happening, the counters what happened.
 FOREIGN_REPORT_S = 2.0
@@ -216,6 +225,8 @@ class LegPlantNode(GpclegNode):
         self.resends = 0
         self.overruns = 0
         self.rebases = 0
+        self.clock_reanchors = 0          # realtime: stamps re-anchored to the system clock
+        self._clock_check_in = 0          # ticks until the next check
         self._t0_wall = 0.0
         # Largest catch-up after lost ticks (0.5 s worth of periods, at least 10).
         self._max_catch_up = max(10, int(0.5 * cfg.rate_hz))
@@ -275,8 +286,8 @@ class LegPlantNode(GpclegNode):
         self._cmd_subs = [self._pins[j].doorbell for j in self.expected]
         self._diag_due_k = -1             # realtime: a report is due (step it fell due at)
         self._diag_steps = max(1, round(cfg.diagnostics_period_s * cfg.rate_hz))
-        self._report_cost_s = 0.0         # wall s to build and publish the last report
-        self._report_cost_max_s = 0.0
+        # Realtime: the periodic report runs in stages, one per slack (_report_stages).
+        self._report = common.StagedJob()
         self._diag_timer = common.steady_timer(self, cfg.diagnostics_period_s,
                                                wrap("diagnostics timer", self._on_diag_timer))
         self._pace_timer = None
@@ -518,7 +529,12 @@ class LegPlantNode(GpclegNode):
         if now - (self.k + 1) * period < self._t0_wall:
             self._t0_wall = now - (self.k + 1) * period
         elapsed = (now - self._t0_wall) / period
-        due = int(elapsed + 0.1) - self.k
+        # Whole periods only (1e-9 s for rounding): a tick 0.9 period late is still in its
+        # period. Rounding it up (0.1, before issue 14) stepped a period too early, the next
+        # on-time tick then looked early and moved _t0_wall a period back, and the states
+        # gained a period on the wall clock; under load they ran 2.5 s ahead, beyond the
+        # controllers' 1 s tolerance, and every state was refused (bench_memory soak).
+        due = int(elapsed + 1e-9 / period) - self.k
         if due <= 0:
             return
         late = elapsed - (self.k + 1)
@@ -530,10 +546,18 @@ class LegPlantNode(GpclegNode):
             # time): the state stream then shows the gap it had, and the controllers
             # re-initialise from the measured state (state_gap_s) instead of tracking a
             # reference 0.5 s or more in their past.
+            # Stamps and schedule move by the same whole periods, so the schedule keeps the
+            # timer's phase: re-basing it on this (late) tick put the schedule up to a period
+            # late, the next on-time tick pulled it back, and the stamps kept the difference
+            # (issue 14's soak: the states drifted ahead of the wall clock, stall by stall).
             self.rebases += 1
             self.start_ns += (due - 1) * self.dt_ns
-            self._t0_wall = now - (self.k + 1) * period
+            self._t0_wall += (due - 1) * period
             due = 1
+        self._clock_check_in -= 1
+        if self._clock_check_in <= 0:
+            self._clock_check_in = CLOCK_CHECK_TICKS
+            self._check_clock(due)
         if self._run_active:
             self._run_tick(now, period, late * period, due)
         elif self._run_from_k is None:
@@ -558,6 +582,25 @@ class LegPlantNode(GpclegNode):
             self._publish_diag_soon = False
             self._diag_due_k = -1
             self.publish_diagnostics()
+        elif self._report.busy and self.k - self._report.started_at >= self._diag_steps:
+            self._report.finish()   # no commands came to run its stages in their slack
+
+    def _check_clock(self, due: int) -> None:
+        """Keep the stamps on the system clock (ROS time, which the controllers judge stamps
+        by), should it move against the steady clock the ticks run on (a clock step): beyond
+        CLOCK_SKEW_S, re-anchor by whole periods, count and report it. Without it, the states
+        would be refused as stamped beyond the controllers' tolerance and the leg stay in its
+        safe state for good."""
+        stamp = self.start_ns + (self.k + due) * self.dt_ns   # of the state to publish now
+        skew = time.time_ns() - stamp
+        if abs(skew) <= CLOCK_SKEW_S * 1e9:
+            return
+        self.start_ns += round(skew / self.dt_ns) * self.dt_ns
+        self.clock_reanchors += 1
+        self._publish_diag_soon = True
+        self.get_logger().warning(
+            f"the system clock moved {skew * 1e-9:+.3f} s against the steady clock: state "
+            "stamps re-anchored to it (the controllers re-initialise at the jump)")
 
     def _run_tick(self, now: float, period: float, late_s: float, due: int) -> None:
         """Run statistics of the tick that ends the period of state ``stamp_ns``."""
@@ -687,11 +730,13 @@ class LegPlantNode(GpclegNode):
         self._have_cmd[j] = True
         if all(self._fresh[i] for i in self.expected):
             self._record_latency()
-            if self._diag_due_k >= 0 and common.report_slot(
+            if self._report.busy:
+                self._report.step()
+            elif self._diag_due_k >= 0 and common.report_slot(
                     self.stamp_ns, self.dt_ns, self.cfg.diagnostics_period_s,
                     common.REPORT_PHASE["plant"]):
                 self._diag_due_k = -1
-                self.publish_diagnostics()
+                self._report.start(self._report_stages(), self.k)
 
     # ---- commands ------------------------------------------------------------------------
     def _on_foreign(self, j: int, name: str, count: int) -> None:
@@ -765,7 +810,7 @@ class LegPlantNode(GpclegNode):
         if n == 0:
             return {"latency_p50_ms": 0.0, "latency_p99_ms": 0.0, "latency_max_ms": 0.0}
         a = self._lat[:n] * 1e3
-        p50, p99 = np.percentile(a, (50, 99))
+        p50, p99 = sample_percentiles(a, (50, 99))
         return {"latency_p50_ms": float(p50), "latency_p99_ms": float(p99),
                 "latency_max_ms": float(a.max())}
 
@@ -773,9 +818,10 @@ class LegPlantNode(GpclegNode):
         """``diagnostics_report`` as DiagnosticStatus messages."""
         return [cv.status_message(s) for s in self.diagnostics_report(now_s)]
 
-    def diagnostics_report(self, now_s: float | None = None) -> list[cv.Status]:
+    def diagnostics_report(self, now_s: float | None = None,
+                           stats: dict[str, float] | None = None) -> list[cv.Status]:
         """The plant's status and one per joint drive; ``now_s``: perf_counter() s of the
-        report (default: now)."""
+        report (default: now); ``stats``: latency_stats() and run_stats() (default: now)."""
         dt = self.dt_ns * 1e-9
         mode = self.cfg.timing_mode
         waiting = ""
@@ -809,9 +855,10 @@ class LegPlantNode(GpclegNode):
             "step_misses": self.step_misses,
             "miss_ratio": self.step_misses / self.k if self.k else 0.0,
             "overruns": self.overruns, "rebases": self.rebases, "resends": self.resends,
+            "clock_reanchors": self.clock_reanchors,
             "waiting": waiting,
-            "report_cost_ms": self._report_cost_s * 1e3,
-            "max_report_cost_ms": self._report_cost_max_s * 1e3,
+            "report_cost_ms": self._report.last_s * 1e3,
+            "max_report_stage_ms": self._report.max_stage_s * 1e3,
         }
         now = time.perf_counter() if now_s is None else now_s
         values.update(self.rtf.values(now, self.k * dt))
@@ -825,11 +872,13 @@ class LegPlantNode(GpclegNode):
                 "wall_clock_waits": self.wall_clock_waits,
             })
         values.update(self.guard.values())
-        values.update(self.latency_stats())
-        values.update(self.run_stats())
+        if stats is None:
+            stats = {**self.latency_stats(), **self.run_stats()}
+        values.update(stats)
         nj = min(self._jit_n, self._jit.size)
         if nj:
-            values["period_jitter_p99_ms"] = float(np.percentile(np.abs(self._jit[:nj]), 99)) * 1e3
+            values["period_jitter_p99_ms"] = sample_percentiles(np.abs(self._jit[:nj]),
+                                                                (99,))[0] * 1e3
         statuses = [cv.Status(f"{self.get_name()}: plant", level, message, values, "leg_plant")]
         for j, joint in enumerate(JOINTS):
             expected = j in self.expected
@@ -901,15 +950,26 @@ class LegPlantNode(GpclegNode):
         self.publish_diagnostics()
 
     def publish_diagnostics(self) -> None:
-        stamp = self.stamp_ns if self.lockstep else max(self.get_clock().now().nanoseconds, 0)
+        """Publish a report now, in one go (an unfinished staged one is dropped)."""
+        self._report.start(self._report_stages())
+        self._report.finish()
+
+    def _report_stages(self) -> Iterator[None]:
+        """One report, yielding between its stages: statistics, statuses, CDR, publication.
+        In the running graph at 1 kHz these took ~0.45 + 0.12, ~0.4 and ~0.45 ms before they
+        were made cheaper: one slack each keeps every stage well inside one."""
+        stats = {**self.latency_stats(), **self.run_stats()}
+        yield
         now = time.perf_counter()
-        self._diag_pub.publish(cv.encode_diagnostic_array(stamp, self.diagnostics_report(now)))
-        # The real-time factor's next period starts at this report.
-        self.rtf.mark(now, self.k * self.dt_ns * 1e-9)
-        cost = time.perf_counter() - now
-        self._report_cost_s = cost
-        if cost > self._report_cost_max_s:
-            self._report_cost_max_s = cost
+        sim_s = self.k * self.dt_ns * 1e-9
+        report = self.diagnostics_report(now, stats)
+        yield
+        stamp = self.stamp_ns if self.lockstep else max(self.get_clock().now().nanoseconds, 0)
+        data = cv.encode_diagnostic_array(stamp, report)
+        yield
+        self._diag_pub.publish(data)
+        # The real-time factor's next period starts at this report's figures.
+        self.rtf.mark(now, sim_s)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -84,6 +84,28 @@ class DurationHistogram:
         return out
 
 
+def sample_percentiles(x: np.ndarray, ps: Sequence[float]) -> list[float]:
+    """Percentiles ``ps`` (0-100) of the 1-D sample ``x`` by numpy's default (linear)
+    method; [0.0 ...] when empty.
+
+    One sort and an interpolation: ``np.percentile``'s general machinery cost ~450 us for
+    two percentiles of 1000 samples in the running 1 kHz graph (issue 14), this ~30."""
+    n = x.size
+    if n == 0:
+        return [0.0 for _ in ps]
+    a = np.sort(x)
+    out = []
+    for p in ps:
+        pos = p / 100.0 * (n - 1)
+        lo = int(pos)
+        hi = min(lo + 1, n - 1)
+        t = pos - lo
+        lo_v, hi_v = float(a[lo]), float(a[hi])
+        # numpy's _lerp: from the nearer end, so an endpoint comes back exactly.
+        out.append(hi_v - (hi_v - lo_v) * (1.0 - t) if t >= 0.5 else lo_v + (hi_v - lo_v) * t)
+    return out
+
+
 def run_summary(steps: int, step_misses: int, overruns: int, latency: DurationHistogram,
                 period_error: DurationHistogram, lateness: DurationHistogram
                 ) -> dict[str, float]:

@@ -259,16 +259,19 @@ def test_periodic_reports_go_out_in_their_own_slots(graph, P) -> None:
         name = m.status[0].name
         who = "plant" if name.endswith(": plant") else name.rsplit(" ", 1)[-1]
         if who in offsets:
-            # The report's stamp is the node's clock at publication: the state's stamp
-            # plus the latency of its commands, under a period here.
+            # The report starts in the slot and runs one stage per period (common.StagedJob):
+            # its stamp, the node's clock when it is encoded, is 0-3 periods after the
+            # slot's state stamp (1-2 stages, the commands' latency, and the plant's stamps
+            # may lead its clock by the lateness of its first tick).
             slot = int(common.REPORT_PHASE[who] * n)
             offsets[who].append((cv.time_to_ns(m.header.stamp) // dt - slot) % n)
     for who, off in offsets.items():
         assert len(off) >= 8, (who, off)       # 2.5 s at one report per 0.2 s
-        in_slot = sum(o in (0, 1) for o in off)
+        in_slot = sum(o in range(0, 4) for o in off)
         assert in_slot >= 0.75 * len(off), (who, off)
-    # The three slots are distinct periods.
-    assert len({int(common.REPORT_PHASE[w] * n) for w in offsets}) == 3
+    # The three slots are 5 periods apart: no two reports in one period.
+    slots = sorted(int(common.REPORT_PHASE[w] * n) for w in offsets)
+    assert min(b - a for a, b in zip(slots, slots[1:] + [slots[0] + n])) >= 5
 
 
 def test_report_slot_is_one_period_per_report() -> None:
