@@ -551,16 +551,8 @@ class _CdrWriter:
         self.out.extend(struct.pack("<iI", sec, nanosec))
 
     def string(self, text: str) -> None:
-        # rclpy cuts a string at a NUL and cannot encode a lone surrogate: refuse both rather
-        # than write what no library would read back.
-        if "\x00" in text:
-            raise MessageError(f"string {text!r} contains NUL, which CDR strings cannot hold")
-        try:
-            data = text.encode("utf-8") + b"\x00"
-        except UnicodeEncodeError as exc:
-            raise MessageError(f"string {text!r} is not encodable as UTF-8 ({exc})") from None
-        self.uint32(len(data))
-        self.out.extend(data)
+        self.pad(4)
+        self.out.extend(_cdr_string(text))
 
     def doubles(self, values: Sequence[float]) -> int | None:
         """A sequence<double>; returns the offset of its first double (None when empty)."""
@@ -1114,8 +1106,8 @@ _KEY_CACHE_MAX = 4096
 
 def _cdr_string(text: str) -> bytes:
     """``text`` as a CDR string without its alignment: uint32 length (with the NUL), UTF-8,
-    NUL. MessageError for what CDR strings cannot hold (rclpy cuts at a NUL and cannot
-    encode a lone surrogate)."""
+    NUL. MessageError for what CDR strings cannot hold: rclpy cuts a string at a NUL and
+    cannot encode a lone surrogate, so no encoder writes what no library would read back."""
     if "\x00" in text:
         raise MessageError(f"string {text!r} contains NUL, which CDR strings cannot hold")
     try:

@@ -840,11 +840,11 @@ class JointControllerNode(GpclegNode):
                          self.joint)
 
     def _on_diag_timer(self) -> None:
-        """Periodic report. While realtime stepping runs it goes out right after a command in
-        the joint's slot (common.report_slot), in the slack of that period: building and
-        publishing it (~0.1 ms) between a state and its command would delay the command, and
-        in the plant's or the other joint's slot it would add to theirs. If no slot came since
-        the last tick, from here."""
+        """Periodic report. While realtime stepping runs it starts after a command in the
+        joint's slot (common.report_slot) and runs in stages, one per period, in the slack
+        after the command: in one go it took ~0.4 ms in the running 1 kHz graph, which between
+        a state and its command would delay the command, and in the plant's or the other
+        joint's slot would add to theirs. If no slot came since the last tick, from here."""
         if self.lockstep or not self._started or self._diag_due:
             self.publish_diagnostics()
         else:

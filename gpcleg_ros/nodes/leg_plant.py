@@ -938,11 +938,12 @@ class LegPlantNode(GpclegNode):
                 "empty_doorbells": st.empty_rings}
 
     def _on_diag_timer(self) -> None:
-        """Periodic report. While realtime stepping runs, it is only marked due and goes out
-        in the slack of a period, right after the step's commands arrived, in the plant's
-        slot (common.report_slot; if no slot's commands arrived within a report period, from
-        the tick): publishing it (~0.1 ms) between a state and its commands would delay them,
-        and in the controllers' slots it would delay the next state."""
+        """Periodic report. While realtime stepping runs, it is only marked due; it starts
+        right after the step's commands arrived in the plant's slot (common.report_slot) and
+        runs in stages, one per period, in that slack (if no slot's commands arrived within a
+        report period, from the tick). In one go it took 1.1 - 1.6 ms in the running 1 kHz
+        graph: between a state and its commands it would delay them, and in the controllers'
+        slots it would delay the next state."""
         if self.running and not self.lockstep:
             if self._diag_due_k < 0:
                 self._diag_due_k = self.k
