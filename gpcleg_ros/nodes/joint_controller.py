@@ -95,6 +95,9 @@ class _Segment:
 
 #: Reference table rows resampled at a time beyond what a step needs (JointControllerNode._fill).
 TABLE_CHUNK = 50
+#: Realtime: the next rows of a table are resampled in a slack once fewer than this many
+#: resampled rows are left beyond what the step needs (JointControllerNode._prefill_stage).
+PREFILL_MARGIN = TABLE_CHUNK // 2
 #: A refused input or a re-initialisation stays on /diagnostics this long, s (wall clock).
 ALARM_HOLD_S = 2.0
 #: Of a gap of lost states, at most this many (the last ones) are stepped through (_catch_up):
@@ -146,8 +149,11 @@ class JointControllerNode(GpclegNode):
         self._writer = cv.RawCommandWriter(self.joint)
         self.last_command = 0.0
         self._segments: list[_Segment] = []
-        self._ref_backlog: bytes | JointTrajectory | None = None  # waiting to be read
-        self._ref_ready: cv.ReferenceSegment | None = None          # read, waiting for its table
+        # Realtime: a reference that came while stepping, taken in stages (_reference_stages)
+        self._ref_job = common.StagedJob()
+        self._ref_stage = 0               # stages of the waiting reference run so far
+        self._prefill_due: _Segment | None = None  # a table whose next rows are due soon
+        self._prefill_rows = 0
         self._epoch_ns: int | None = None
         self._grid_offset_ns: int | None = None
         self._last_stamp_ns: int | None = None
@@ -361,42 +367,68 @@ class JointControllerNode(GpclegNode):
     def _on_reference(self, msg: bytes | JointTrajectory) -> None:
         """A reference, serialized (the subscription is raw) or a message.
 
-        Realtime, once stepping: kept as it came and taken in two stages, read (and checked),
-        then resampled, each right after a command of this controller, in the slack of that
-        period, and only after every other command it sends (odd or even ones, by joint), so
-        that two controllers in one process never both spend a period's slack on it. Doing it
-        (~0.1-0.4 ms per controller) when it arrives could fall between a state and its
-        command and make that step miss. The steps in between use the previous message, which
-        still covers them (the points sit on one global grid: the numbers are the same).
-        Lockstep and before the first state: taken at once."""
+        Realtime, once stepping: kept as it came and taken in stages (_reference_stages), each
+        right after a command of this controller, in the slack of that period, and only after
+        every other command it sends (odd or even ones, by joint), so that two controllers in
+        one process never both spend a period's slack on it. Doing it when it arrives (~1 ms
+        per controller in the running 1 kHz graph, measured) could fall between a state and
+        its command and make that step miss. The steps in between use the previous message,
+        which still covers them (the points sit on one global grid: the numbers are the
+        same). Lockstep and before the first state: taken at once."""
         if self.lockstep or not self._started:
             self._accept_reference(msg)
             return
         self._take_backlog()   # an older one still waiting: finish it now
-        self._ref_backlog = msg
+        self._ref_stage = 0
+        self._ref_job.start(self._reference_stages(msg), run=False)
+
+    def _reference_stages(self, msg: bytes | JointTrajectory) -> Iterator[None]:
+        """One waiting reference, yielding between its stages. Their costs in the running
+        composed 1 kHz graph (53 points, measured with timers around each): decoding 0.35 ms,
+        the plausibility checks 0.14 ms, the spline 0.12 ms, the table 0.21 ms; in two stages
+        (read, then resample) a stage took 0.4-0.8 ms, which with the period's steps (~0.56
+        ms composed) left a 1 ms period too little for the next tick (issue 14)."""
+        seg = self._decode_reference(msg)
+        if seg is None:
+            return
+        yield
+        if not self._plausible_reference(seg):
+            return
+        yield
+        new = self._segment(seg)
+        yield
+        self._install_segment(new)
+
+    @property
+    def reference_waiting(self) -> bool:
+        """A reference came while stepping and is not in use yet (stages left to run)."""
+        return self._ref_job.busy
 
     def _take_backlog(self) -> None:
         """Finish the waiting reference, if any, at once."""
-        msg, self._ref_backlog = self._ref_backlog, None
-        if msg is not None:
-            self._ref_ready = self._read_reference(msg)
-        seg, self._ref_ready = self._ref_ready, None
-        if seg is not None:
-            self._add_segment(seg)
+        self._ref_job.finish()
 
     def _backlog_stage(self) -> bool:
         """One stage of the waiting reference, after a command in this controller's turn;
         True when it ran one."""
-        if self.answered % 2 != self.joint_index % 2:
+        if not self._ref_job.busy or self.answered % 2 != self.joint_index % 2:
             return False
-        if self._ref_backlog is not None:
-            msg, self._ref_backlog = self._ref_backlog, None
-            self._ref_ready = self._read_reference(msg)
-        elif self._ref_ready is not None:
-            seg, self._ref_ready = self._ref_ready, None
-            self._add_segment(seg)
-        else:
+        self._ref_stage += 1
+        self._ref_job.step()
+        return True
+
+    def _prefill_stage(self) -> bool:
+        """Resample the next rows of the table in use, in this controller's turn, before a
+        step needs them; True when it did. In the step that first needed them they cost
+        ~0.2 ms between the state and its command (every TABLE_CHUNK steps, measured in the
+        running 1 kHz graph)."""
+        s = self._prefill_due
+        if s is None or self.answered % 2 != self.joint_index % 2:
             return False
+        self._prefill_due = None
+        if s.table is None or s.grid_key is None:
+            return False
+        self._fill(s, self._prefill_rows + PREFILL_MARGIN)
         return True
 
     def _accept_reference(self, msg: bytes | JointTrajectory) -> None:
@@ -407,14 +439,23 @@ class JointControllerNode(GpclegNode):
 
     def _read_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
         """The message as arrays, or None when refused (counted and reported)."""
+        seg = self._decode_reference(msg)
+        return seg if seg is not None and self._plausible_reference(seg) else None
+
+    def _decode_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
+        """The message as arrays, or None when malformed (counted and reported)."""
         try:
-            seg = cv.read_trajectory_raw(msg, JOINTS, exact=True) if isinstance(msg, bytes) \
+            return cv.read_trajectory_raw(msg, JOINTS, exact=True) if isinstance(msg, bytes) \
                 else cv.read_trajectory(msg, JOINTS, exact=True)
         except cv.MessageError as exc:
             self.bad_references += 1
             self.last_error = f"reference refused: {exc}"
             self._alarm(cv.WARN, self.last_error, log=self.bad_references == 1)
             return None
+
+    def _plausible_reference(self, seg: cv.ReferenceSegment) -> bool:
+        """True when a decoded reference is plausible for this leg and this node's clock;
+        False when refused (counted and reported)."""
         try:
             # Plausible for this leg, or refused whole (the previous one stays in force);
             # bounded positions, speeds and spacing also keep every later interpolation
@@ -437,16 +478,23 @@ class JointControllerNode(GpclegNode):
             self._alarm(cv.WARN, self.last_error,
                         log=self.implausible_references == 1 or
                         self.implausible_references % 100 == 0)
-            return None
-        return seg
+            return False
+        return True
 
     def _add_segment(self, seg: cv.ReferenceSegment) -> None:
         """Interpolate a read reference and lay out its table; answer a deferred state."""
+        self._install_segment(self._segment(seg))
+
+    def _segment(self, seg: cv.ReferenceSegment) -> _Segment:
+        """A read reference with its spline (no table yet)."""
         if self._epoch_ns is None:
             self._epoch_ns = seg.start_ns
         t_s = (seg.times_ns - self._epoch_ns).astype(np.float64) * 1e-9
-        new = _Segment(seg, t_s, HermiteSpline(t_s, seg.positions, seg.velocities),
-                       seg.start_ns, seg.end_ns)
+        return _Segment(seg, t_s, HermiteSpline(t_s, seg.positions, seg.velocities),
+                        seg.start_ns, seg.end_ns)
+
+    def _install_segment(self, new: _Segment) -> None:
+        """Lay out the table of ``new``, put it in use, answer a deferred state."""
         if self._grid_offset_ns is not None:
             # Resample now, between steps, not in the first step that needs it (the same
             # table either way: it depends only on the segment and the grid).
@@ -513,7 +561,9 @@ class JointControllerNode(GpclegNode):
                 self._table(s)
             i = (stamp_ns - off) // self._ts_ns - s.k_first
             if i + n > s.filled:
-                self._fill(s, i + n)
+                self._fill(s, i + n)   # normally done ahead, in a slack (_prefill_stage)
+            if s.filled - (i + n) < PREFILL_MARGIN and s.filled < s.table.shape[0]:
+                self._prefill_due, self._prefill_rows = s, i + n
             w = s.table[i:i + n]
             if w.shape[0] == n:
                 return w
@@ -657,8 +707,7 @@ class JointControllerNode(GpclegNode):
                 # Re-initialised (not the first start, whose reference the gait_reference's
                 # ramp_time_s shapes): lead the reference in from where the joint is.
                 self._blend = (stamp, stamp + self._blend_ns, y)
-        if (self._ref_backlog is not None or self._ref_ready is not None) and \
-                self._covering(stamp) is None:
+        if self._ref_job.busy and self._covering(stamp) is None:
             self._take_backlog()   # the waiting message is needed now
         last = self._last_stamp_ns
         if last is not None and stamp - last > self._ts_ns and not self.voltage_mode:
@@ -724,9 +773,9 @@ class JointControllerNode(GpclegNode):
             self._diag_due = False
             self._report.start(self._report_stages(), run=False)
         # One piece of off-path work per slack: a stage of a waiting reference first (it is
-        # needed for tracking), else a stage of the report.
-        if (self._ref_backlog is None and self._ref_ready is None) or \
-                not self._backlog_stage():
+        # needed for tracking), then the table rows the next steps need, else a stage of the
+        # report.
+        if not self._backlog_stage() and not self._prefill_stage():
             self._report.step()
 
     def _catch_up(self, last: int, stamp: int, y: float) -> None:

@@ -58,7 +58,8 @@ def test_refused_reference_is_reported_and_a_good_one_is_used(graph, P) -> None:
 
 def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     """While stepping in realtime a new reference is taken after the next commands, in their
-    periods' slack (never between a state and its command), in two stages on the hip's turns."""
+    periods' slack (never between a state and its command), in four stages on the hip's turns
+    (decode, checks, spline, table)."""
     from sensor_msgs.msg import JointState
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
                                       parameter_overrides=P(**LOOSE)))
@@ -82,23 +83,58 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     second = _reference()
     second.points[-1].positions[0] = 0.25   # another message (same grid)
     ref_pub.publish(second)
-    assert graph.spin_until(lambda: ctl._ref_backlog is not None, 5.0)
+    assert graph.spin_until(lambda: ctl.reference_waiting, 5.0)
     assert len(ctl._segments) == 1          # waiting for the next commands
-    # Two stages (read, then resample), each after a command in the hip's turn (even
-    # commands: the knee takes the odd ones); the commands in between use the first message.
+    # Four stages, each after a command in the hip's turn (even commands: the knee takes the
+    # odd ones); the commands in between use the first message.
     stages = []
-    for k in range(2, 8):
+    for k in range(2, 14):
         state(k)
-        stages.append((ctl._ref_backlog is None, ctl._ref_ready is not None,
-                       len(ctl._segments)))
+        stages.append((ctl._ref_stage, ctl.reference_waiting, len(ctl._segments)))
         if len(ctl._segments) == 2:
             break
-    # After the command of state(k) the hip has answered k + 1 states: its turn when even.
-    # state(2): 3, waits; state(3): 4, read; state(4): 5, waits; state(5): 6, resampled, in use.
-    assert stages == [(False, False, 1), (True, True, 1), (True, True, 1), (True, False, 2)], \
-        stages
-    assert ctl._ref_backlog is None and ctl._ref_ready is None
+    # After the command of state(k) the hip has answered k + 1 states: its turn when even,
+    # so the stages run after state(3), (5), (7) and (9); the table is in use after the last.
+    assert stages == [(0, True, 1), (1, True, 1), (1, True, 1), (2, True, 1), (2, True, 1),
+                      (3, True, 1), (3, True, 1), (4, False, 2)], stages
+    np.testing.assert_array_equal(ctl._segments[-1].seg.positions,
+                                  cv.read_trajectory(second, JOINTS).positions)
     assert ctl.bad_references == 0
+
+
+def test_realtime_table_rows_are_resampled_ahead_in_the_slack(graph, P) -> None:
+    """While stepping, the next rows of the reference table are resampled in a slack of the
+    controller's turn before a step needs them: no step resamples its own window."""
+    from sensor_msgs.msg import JointState
+    from gpcleg_ros.nodes import joint_controller as jc
+    ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
+                                      parameter_overrides=P(**LOOSE)))
+    node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
+    ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
+    state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
+                                      common.STATE_PUB_QOS)
+    cmds = graph.recorder({"/hip/command": JointState})
+    ref_pub.publish(_reference(200))   # 3.98 s: the steps stay within its table
+    assert graph.spin_until(lambda: len(ctl._segments) == 1, 5.0)
+    seg = ctl._segments[0]
+    in_step = []
+    orig_window = ctl._window
+
+    def window(stamp_ns: int):
+        before = seg.filled
+        w = orig_window(stamp_ns)
+        in_step.append(seg.filled != before)
+        return w
+    ctl._window = window
+    n = 3 * jc.TABLE_CHUNK
+    for k in range(n):
+        state_pub.publish(cv.arrays_to_joint_state(T0 + k * 10_000_000, JOINTS, np.zeros(2),
+                                                   np.zeros(2), np.zeros(2)))
+        assert graph.spin_until(lambda: len(cmds.data["/hip/command"]) == k + 1, 5.0)
+    assert len(in_step) == n
+    # The first step lays out the table (its first rows); none after it resamples rows.
+    assert not any(in_step[1:]), [i for i, x in enumerate(in_step) if x]
+    assert seg.filled >= n + ctl.controller.preview_samples + 1
 
 
 def test_realtime_diagnostics_go_out_after_a_command(graph, P) -> None:
