@@ -56,10 +56,9 @@ def test_refused_reference_is_reported_and_a_good_one_is_used(graph, P) -> None:
     assert ctl.bad_references == 1
 
 
-def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
-    """While stepping in realtime a new reference is taken after the next commands, in their
-    periods' slack (never between a state and its command), in four stages on the hip's turns
-    (decode, checks, spline, table)."""
+def _hip_with_feeder(graph, P):
+    """A realtime gpc_hip and a node publishing references and states to it: (controller,
+    reference publisher, state publisher, recorder of /hip/command)."""
     from sensor_msgs.msg import JointState
     ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
                                       parameter_overrides=P(**LOOSE)))
@@ -67,7 +66,14 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
     state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
                                       common.STATE_PUB_QOS)
-    cmds = graph.recorder({"/hip/command": JointState})
+    return ctl, ref_pub, state_pub, graph.recorder({"/hip/command": JointState})
+
+
+def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
+    """While stepping in realtime a new reference is taken after the next commands, in their
+    periods' slack (never between a state and its command), in four stages on the hip's turns
+    (decode, checks, spline, table)."""
+    ctl, ref_pub, state_pub, cmds = _hip_with_feeder(graph, P)
     ts_ns = 10_000_000
 
     def state(k: int) -> None:
@@ -105,15 +111,8 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
 def test_realtime_table_rows_are_resampled_ahead_in_the_slack(graph, P) -> None:
     """While stepping, the next rows of the reference table are resampled in a slack of the
     controller's turn before a step needs them: no step resamples its own window."""
-    from sensor_msgs.msg import JointState
     from gpcleg_ros.nodes import joint_controller as jc
-    ctl = graph.add(GpcControllerNode("gpc_hip", joint="hip", context=graph.ctx,
-                                      parameter_overrides=P(**LOOSE)))
-    node = graph.add(rclpy.create_node("feeder", context=graph.ctx))
-    ref_pub = node.create_publisher(JointTrajectory, common.REFERENCE_TOPIC, common.REFERENCE_QOS)
-    state_pub = node.create_publisher(JointState, common.JOINT_STATES_TOPIC,
-                                      common.STATE_PUB_QOS)
-    cmds = graph.recorder({"/hip/command": JointState})
+    ctl, ref_pub, state_pub, cmds = _hip_with_feeder(graph, P)
     ref_pub.publish(_reference(200))   # 3.98 s: the steps stay within its table
     assert graph.spin_until(lambda: len(ctl._segments) == 1, 5.0)
     seg = ctl._segments[0]
