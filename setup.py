@@ -17,6 +17,7 @@ EXECUTABLES = {
     "composed": "gpcleg_ros.nodes.composed:main",
     "experiment": "gpcleg_ros.experiment:main",
     "analyze": "gpcleg_ros.analyze:main",
+    "study": "gpcleg_ros.study:main",
 }
 
 setup(
@@ -31,6 +32,9 @@ setup(
     ],
     install_requires=["setuptools", "numpy", "scipy", "rosbags", "mcap", "ruamel.yaml", "pyyaml",
                       "matplotlib"],
+    # `pip install .[cluster]`: the population study on a dask.distributed cluster
+    # (study --scheduler); the local --workers need nothing more.
+    extras_require={"cluster": ["dask[distributed]>=2024.1"]},
     zip_safe=False,
     maintainer="gpcleg_ros developers",
     maintainer_email="gpcleg-ros@example.com",

@@ -90,7 +90,7 @@ class BagAnalysis:
         if self.commands is not None:
             out["command_peak"] = {j: float(self.commands[j].peak) for j in JOINTS}
             out["command_rms"] = {j: float(self.commands[j].rms) for j in JOINTS}
-            out["command_noise_rms"] = {j: float(self.commands[j].noise_rms) for j in JOINTS}
+            out["command_increment_rms"] = {j: float(self.commands[j].increment_rms) for j in JOINTS}
         if self.energy_J is not None:
             out["energy_drawn_J"] = {j: float(self.energy_J[j]["drawn_J"]) for j in JOINTS}
             out["energy_net_J"] = {j: float(self.energy_J[j]["net_J"]) for j in JOINTS}

@@ -9,7 +9,12 @@
 4. the offline analysis of the bags (the same code as the ``analyze`` executable);
 5. a Markdown report with PNG figures and ``summary.json``.
 
-``ros2 run gpcleg_ros experiment [--output DIR] [--config paper_100hz|fast_1khz|FILE]``.
+``ros2 run gpcleg_ros experiment [--output DIR] [--config paper_100hz|fast_1khz|FILE]
+[--model FILE]``. ``--model`` skips step 1 and runs the controllers on a model file the
+identifier wrote (identification is deterministic in lockstep: a model identified once for
+the same plant parameters gives the same numbers, bit for bit, as identifying again; the
+population study, :mod:`gpcleg_ros.study`, identifies once per patient and config this way).
+:func:`run_case` is the steps as a function, the one code path of ``experiment`` and ``study``.
 By default the run is invisible to other ROS processes (ROS_AUTOMATIC_DISCOVERY_RANGE=OFF):
 lockstep must not take commands it did not make. ``--discoverable`` lifts that, e.g. to watch
 with ``ros2 topic echo``.
@@ -27,10 +32,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+
+if TYPE_CHECKING:
+    from gpcleg_ros.core.leg import LegParams
 
 CONFIGS = ("paper_100hz", "fast_1khz")
 RUN_TOPICS = ["/joint_states", "/motor_states", "/gait_reference", "/hip/command", "/knee/command",
@@ -257,15 +265,188 @@ def identification_figures(ident: Any, out: Path) -> dict[str, Path]:
     }
 
 
+class IdentificationRefused(RuntimeError):
+    """The identification experiment refused its data (experiment exit code 4); the message
+    is the identifier's reason."""
+
+
+@dataclass
+class CaseRun:
+    """What :func:`run_case` made: the runs' analyses and where everything is.
+
+    ``runs`` and ``bags`` have one entry per controller run, in the order asked (``gpc``,
+    ``pid``); ``phi`` / ``phi_true`` (shape (9,), Eq. 7) are the stage-1 parameters and those
+    of the leg the plant ran, None when the model file has no ``feedforward_phi``."""
+
+    config: Path
+    out: Path
+    rate_hz: float
+    stride_time_s: float
+    strides: float
+    duration_s: float
+    model_file: Path | None
+    identified: bool
+    runs: dict[str, Any]
+    bags: dict[str, Path]
+    phi: np.ndarray | None = None
+    phi_true: np.ndarray | None = None
+    report: Path | None = None
+    summary: dict[str, Any] | None = None
+
+
+def config_leg(config: Path) -> LegParams:
+    """The LegParams a plant started with ``config`` runs: the defaults with the ``leg.*``
+    keys of its ``/**`` and ``leg_plant`` sections (in that order, as rcl applies them)."""
+    from gpcleg_ros.core.leg import LegParams
+
+    doc = yaml.safe_load(config.read_text()) or {}
+    given: dict[str, float] = {}
+    for section in ("/**", "leg_plant", "/leg_plant"):
+        body = doc.get(section)
+        params = body.get("ros__parameters") if isinstance(body, dict) else None
+        if isinstance(params, dict):
+            given.update({k[4:]: float(v) for k, v in params.items() if k.startswith("leg.")})
+    return LegParams(**given)
+
+
+def run_case(config: Path, out: Path, strides: float, model_file: Path | None = None,
+             controllers: Sequence[str] = ("gpc", "pid"), report: bool = True, *,
+             command: str | None = None, signals: Any = None,
+             where: dict[str, Any] | None = None) -> CaseRun:
+    """One case, the experiment's five steps: identification (skipped when ``model_file`` is
+    given, or when no GPC+I runs), one lockstep run per controller (``gpc``, ``pid``) of
+    ``strides`` strides recorded to ``out/<kind>_bag``, the offline analysis of the bags and,
+    when ``report``, the Markdown report, figures and ``summary.json`` in ``out``.
+
+    ``config`` is a parameters file (every node's section); ``out`` must exist. ``signals``
+    (a common.ShutdownSignals, main thread only) defers SIGINT/SIGTERM to between two
+    callbacks and turns it into KeyboardInterrupt once the phase is closed; ``where`` gets
+    the current step (main's interrupt message). The caller sets up DDS isolation.
+
+    Raises IdentificationRefused (the identifier's reason), model_io.ModelFileError (bad
+    ``model_file``), ValueError for unknown controllers; anything a node raises at start-up
+    (a refused parameter: parameters.ParameterError) passes through.
+    """
+    from gpcleg_ros import analysis
+    from gpcleg_ros import report as rpt_mod
+    from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S
+    from gpcleg_ros.core.model_io import read_model_file
+
+    bad = [c for c in controllers if c not in ("gpc", "pid")]
+    if bad or not controllers:
+        raise ValueError(f"controllers {list(controllers)!r}: must be a non-empty subset of "
+                         "('gpc', 'pid')")
+
+    def phase(step: str, run: Callable[..., Any], *run_args: Any) -> Any:
+        # A lockstep phase: executor callbacks run, so a signal only asks to stop (Phase.spin
+        # then stops between two callbacks); checked again once the phase is closed.
+        if where is not None:
+            where["step"] = step
+        if signals is None:
+            return run(*run_args)
+        with signals.deferred():
+            result = run(*run_args)
+        if signals.stop.done():
+            raise KeyboardInterrupt
+        return result
+
+    t_start = time.monotonic()
+    rate_hz = float(node_parameters(config, "leg_plant").get("rate_hz", 100.0))
+    stride = float(node_parameters(config, "gait_reference").get("stride_time_s", DEFAULT_STRIDE_TIME_S))
+    duration = strides * stride
+    print(f"gpcleg_ros experiment: config {config} ({rate_hz:g} Hz), output {out}", flush=True)
+
+    ident = None
+    phi = phi_true = None
+    if model_file is None and "gpc" in controllers:
+        print("1/5 identification experiment (lockstep)", flush=True)
+        ident, phi_true = phase("1/5 identification", identify_phase, config, out, rate_hz)
+        if not ident.done.result():
+            raise IdentificationRefused(str(ident.error))
+        model_file = ident.output_path
+        phi = ident.stage1.phi
+        print(f"  model: {model_file}", flush=True)
+    elif model_file is not None:
+        # The identifier's stage-1 phi, when the file has it, against the leg this config
+        # runs: the same Table 2 as after an identification.
+        _, phi = read_model_file(model_file)
+        phi_true = config_leg(config).phi() if phi is not None else None
+        print(f"1/5 identification skipped: model {model_file}", flush=True)
+    else:
+        print("1/5 identification skipped: no GPC+I run", flush=True)
+
+    bags = {}
+    for i, kind in enumerate(controllers):
+        print(f"{2 + i}/5 {'GPC+I' if kind == 'gpc' else 'PID'} run, {strides:g} strides "
+              f"({duration:.2f} s simulated)", flush=True)
+        bags[kind] = phase(f"{2 + i}/5 {kind} run", control_phase, kind, config, model_file,
+                           out, duration)
+
+    if where is not None:
+        where["step"] = "4/5 analysis"
+    print("4/5 offline analysis of the bags", flush=True)
+    runs = {kind: analysis.analyze_bag(bag, rmse_from_s=stride, stride_time_s=stride)
+            for kind, bag in bags.items()}
+    print(analysis.format_table(runs), flush=True)
+    case = CaseRun(config=config, out=out, rate_hz=rate_hz, stride_time_s=stride,
+                   strides=strides, duration_s=duration, model_file=model_file,
+                   identified=ident is not None, runs=runs, bags=bags, phi=phi,
+                   phi_true=phi_true)
+    if not report:
+        return case
+
+    if where is not None:
+        where["step"] = "5/5 report"
+    print("5/5 report", flush=True)
+    figs = rpt_mod.run_figures(runs, out)
+    if ident is not None:
+        figs.update(identification_figures(ident, out))
+        s1 = ident.stage1
+        notes = [
+            f"Config {config.name}: {rate_hz:g} Hz; identified model in {model_file.name}.",
+            f"Stage 1: cond(Y^T Y) = {s1.condition_number:.3g}, residual RMS "
+            f"{np.round(s1.residual_rms_Nm, 3).tolist()} N m, {s1.n_samples} samples.",
+            "Stage 2 (a q'' + b q' + c sin q = u): " + "; ".join(
+                f"{m.joint}: a = {m.inertia_kgm2:.4g} kg m^2, b = {m.damping_Nms:.4g} N m s, "
+                f"c = {m.stiffness_Nm:.4g} N m" for m in ident.models),
+            "Paper's identified values are its Table 2; its stage-2 models Phi1 = [1.103, 1.79, 20.89], "
+            "Phi2 = [0.0613, 0.3980, 1.6677].",
+        ]
+        ident_extra: dict[str, Any] | None = {
+            "phi_std": s1.phi_std, "condition_number": s1.condition_number,
+            "stage2": {m.joint: {"inertia_kgm2": m.inertia_kgm2, "damping_Nms": m.damping_Nms,
+                                 "stiffness_Nm": m.stiffness_Nm} for m in ident.models},
+            "model_file": str(model_file)}
+    else:
+        given = f"model file {model_file} (given with --model, not identified in this run)" \
+            if model_file is not None else "no model (no GPC+I run)"
+        notes = [f"Config {config.name}: {rate_hz:g} Hz; {given}."]
+        if phi is not None:
+            notes.append("Table 2: the model file's stage-1 parameters (feedforward_phi) "
+                         "against the leg of this config.")
+        ident_extra = {"model_file": str(model_file)} if phi is not None else None
+    case.report = rpt_mod.write_report(out / "report.md", runs=runs, phi=phi, phi_true=phi_true,
+                                       figures=figs, command=command, notes=notes)
+    case.summary = rpt_mod.write_summary(
+        out / "summary.json", runs=runs, phi=phi, phi_true=phi_true,
+        identification_extra=ident_extra,
+        extra={"config": str(config), "rate_hz": rate_hz, "strides": strides,
+               **({} if ident is not None or model_file is None
+                  else {"model_file": str(model_file)}),
+               "wall_time_s": round(time.monotonic() - t_start, 2)})
+    return case
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point (see the module docstring).
 
-    Exit codes: 0 done; 2 a bad argument or config, or an earlier run in the way; 4 the
-    identification refused its data; 128 + the signal number (130 SIGINT, 143 SIGTERM) when
-    SIGINT/SIGTERM interrupted the run: it stops between two callbacks, closes the phase's
-    nodes and prints one line naming the signal and what is left in the output directory
-    (the bag of an interrupted run is not closed: gpcleg_ros.bagio.recover_bag reads it). A
-    repeated signal, from 0.5 s after the first, ends the process at once."""
+    Exit codes: 0 done; 2 a bad argument or config (or ``--model`` file), or an earlier run
+    in the way; 4 the identification refused its data; 128 + the signal number (130 SIGINT,
+    143 SIGTERM) when SIGINT/SIGTERM interrupted the run: it stops between two callbacks,
+    closes the phase's nodes and prints one line naming the signal and what is left in the
+    output directory (the bag of an interrupted run is not closed:
+    gpcleg_ros.bagio.recover_bag reads it). A repeated signal, from 0.5 s after the first,
+    ends the process at once."""
     parser = argparse.ArgumentParser(prog="experiment", description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=None,
                         help="output directory (default: bags/experiment_<config> in the current directory)")
@@ -273,6 +454,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help=f"one of {CONFIGS} or a parameters YAML (default paper_100hz)")
     parser.add_argument("--strides", type=float, default=10.0,
                         help="strides per run, > 1: the metrics start after the first (default 10)")
+    parser.add_argument("--model", type=Path, default=None, metavar="FILE",
+                        help="skip the identification and run the controllers on this model "
+                             "file (the identifier's output, identified_model.yaml)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the bags and report of an earlier run in the output directory")
     parser.add_argument("--discoverable", action="store_true",
@@ -296,22 +480,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
            where: dict[str, Any]) -> int:
-    """main's body: the five steps. ``where`` tells main the step and output directory."""
-    def phase(step: str, run: Callable[..., Any], *run_args: Any) -> Any:
-        # A lockstep phase: executor callbacks run, so a signal only asks to stop (Phase.spin
-        # then stops between two callbacks); checked again once the phase is closed.
-        where["step"] = step
-        with signals.deferred():
-            result = run(*run_args)
-        if signals.stop.done():
-            raise KeyboardInterrupt
-        return result
-
+    """main's body: checks the arguments, then :func:`run_case`. ``where`` tells main the
+    step and output directory."""
     if not args.discoverable:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
 
-    from gpcleg_ros import analysis, report
-    from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S
+    from gpcleg_ros.core.model_io import ModelFileError, read_model_file
 
     try:
         config = resolve_config(args.config)
@@ -322,6 +496,14 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
         print(f"error: --strides {args.strides:g}: must be > 1 (the metrics start after the "
               "first stride)", file=sys.stderr)
         return 2
+    model_file = None
+    if args.model is not None:
+        model_file = args.model.resolve()
+        try:
+            read_model_file(model_file)
+        except ModelFileError as exc:
+            print(f"error: --model: {exc}", file=sys.stderr)
+            return 2
     out = (args.output or Path("bags") / f"experiment_{config.stem}").resolve()
     earlier = [out / n for n in ("gpc_bag", "pid_bag", "summary.json") if (out / n).exists()]
     if earlier and not args.overwrite:
@@ -332,63 +514,15 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
         shutil.rmtree(p) if p.is_dir() else p.unlink()
     out.mkdir(parents=True, exist_ok=True)
     where["out"] = out
-    rate_hz = float(node_parameters(config, "leg_plant").get("rate_hz", 100.0))
-    stride = float(node_parameters(config, "gait_reference").get("stride_time_s", DEFAULT_STRIDE_TIME_S))
-    duration = args.strides * stride
     command = "experiment " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
-    t_start = time.monotonic()
-    print(f"gpcleg_ros experiment: config {config} ({rate_hz:g} Hz), output {out}", flush=True)
-
-    print("1/5 identification experiment (lockstep)", flush=True)
-    ident, phi_true = phase("1/5 identification", identify_phase, config, out, rate_hz)
-    if not ident.done.result():
-        print(f"error: {ident.error}", file=sys.stderr)
+    try:
+        case = run_case(config, out, args.strides, model_file, report=True, command=command,
+                        signals=signals, where=where)
+    except IdentificationRefused as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 4
-    model_file = ident.output_path
-    print(f"  model: {model_file}", flush=True)
-
-    bags = {}
-    for i, kind in enumerate(("gpc", "pid")):
-        print(f"{2 + i}/5 {'GPC+I' if kind == 'gpc' else 'PID'} run, {args.strides:g} strides "
-              f"({duration:.2f} s simulated)", flush=True)
-        bags[kind] = phase(f"{2 + i}/5 {kind} run", control_phase, kind, config, model_file,
-                           out, duration)
-
-    where["step"] = "4/5 analysis"
-    print("4/5 offline analysis of the bags", flush=True)
-    runs = {kind: analysis.analyze_bag(bag, rmse_from_s=stride, stride_time_s=stride)
-            for kind, bag in bags.items()}
-    print(analysis.format_table(runs), flush=True)
-
-    where["step"] = "5/5 report"
-    print("5/5 report", flush=True)
-    figs = report.run_figures(runs, out)
-    figs.update(identification_figures(ident, out))
-    s1 = ident.stage1
-    notes = [
-        f"Config {config.name}: {rate_hz:g} Hz; identified model in {model_file.name}.",
-        f"Stage 1: cond(Y^T Y) = {s1.condition_number:.3g}, residual RMS "
-        f"{np.round(s1.residual_rms_Nm, 3).tolist()} N m, {s1.n_samples} samples.",
-        "Stage 2 (a q'' + b q' + c sin q = u): " + "; ".join(
-            f"{m.joint}: a = {m.inertia_kgm2:.4g} kg m^2, b = {m.damping_Nms:.4g} N m s, "
-            f"c = {m.stiffness_Nm:.4g} N m" for m in ident.models),
-        "Paper's identified values are its Table 2; its stage-2 models Phi1 = [1.103, 1.79, 20.89], "
-        "Phi2 = [0.0613, 0.3980, 1.6677].",
-    ]
-    rpt = report.write_report(out / "report.md", runs=runs, phi=s1.phi, phi_true=phi_true,
-                              figures=figs, command=command, notes=notes)
-    summary = report.write_summary(
-        out / "summary.json", runs=runs, phi=s1.phi, phi_true=phi_true,
-        identification_extra={"phi_std": s1.phi_std, "condition_number": s1.condition_number,
-                               "stage2": {m.joint: {"inertia_kgm2": m.inertia_kgm2,
-                                                    "damping_Nms": m.damping_Nms,
-                                                    "stiffness_Nm": m.stiffness_Nm}
-                                          for m in ident.models},
-                               "model_file": str(model_file)},
-        extra={"config": str(config), "rate_hz": rate_hz, "strides": args.strides,
-               "wall_time_s": round(time.monotonic() - t_start, 2)})
-    print(f"report: {rpt}\nsummary: {out / 'summary.json'}", flush=True)
-    print(json.dumps({k: v["rmse_deg"] for k, v in summary["runs"].items()}), flush=True)
+    print(f"report: {case.report}\nsummary: {out / 'summary.json'}", flush=True)
+    print(json.dumps({k: v["rmse_deg"] for k, v in case.summary["runs"].items()}), flush=True)
     return 0
 
 

@@ -28,7 +28,7 @@ class JointCommand:
 
     peak: float
     rms: float
-    noise_rms: float  # RMS of the command's sample-to-sample difference / sqrt(2)
+    increment_rms: float  # RMS of the sample-to-sample change / sqrt(2) (not the torque noise)
 
 
 def _check(t_s: np.ndarray, *arrays: np.ndarray) -> np.ndarray:
@@ -90,16 +90,20 @@ def command_metrics(u: np.ndarray, mask: np.ndarray | None = None) -> dict[str, 
         out[name] = JointCommand(
             peak=float(np.max(np.abs(uj))),
             rms=float(np.sqrt(np.mean(uj**2))),
-            noise_rms=command_noise_rms(uj),
+            increment_rms=command_increment_rms(uj),
         )
     return out
 
 
-def command_noise_rms(u: np.ndarray) -> float:
-    """High-frequency content of a command: RMS of its first difference / sqrt(2).
+def command_increment_rms(u: np.ndarray) -> float:
+    """How rough a command is: RMS of its sample-to-sample change / sqrt(2), in its unit.
 
-    For white noise of standard deviation s on a smooth signal this tends to s, while the
-    smooth part contributes only its (small) sample-to-sample change.
+    For white noise of standard deviation s on a smooth signal this tends to s, but the
+    command's own motion counts too (a run without sensor noise scores above 0), so this is
+    not the torque noise. The torque noise, the one definition used in the README and the
+    benchmarks (bench/bench_core.py), is the RMS difference between the command of a run with
+    sensor noise and that of the same run without it; it needs the second run, this figure
+    only the one.
     """
     d = np.diff(np.asarray(u, dtype=float))
     return float(np.sqrt(np.mean(d**2) / 2.0)) if d.size else 0.0

@@ -599,7 +599,7 @@ def test_metrics_bad_shapes_give_value_error(t, a, b, sort) -> None:
     if a.ndim == 2 and a.shape[1] == 2 and a.shape[0] >= 2:
         out = metrics.command_metrics(a)
         assert all(math.isfinite(v) for j in out.values()
-                   for v in (j.peak, j.rms, j.noise_rms))
+                   for v in (j.peak, j.rms, j.increment_rms))
     else:
         with pytest.raises(ValueError, match=r"u has shape"):
             metrics.command_metrics(a)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpcleg_ros.core.metrics import command_metrics, command_noise_rms, electrical_energy_J, tracking_metrics
+from gpcleg_ros.core.metrics import command_metrics, command_increment_rms, electrical_energy_J, tracking_metrics
 
 
 def test_tracking_metrics_sine_error() -> None:
@@ -35,9 +35,9 @@ def test_command_metrics_and_noise() -> None:
     m = command_metrics(u)
     assert m["hip"].peak == pytest.approx(10.0, rel=1e-3)
     assert m["knee"].rms == pytest.approx(2.0, rel=0.02)
-    assert m["knee"].noise_rms == pytest.approx(2.0, rel=0.02)
-    assert m["hip"].noise_rms < 1e-3
-    assert command_noise_rms(np.ones(5)) == 0.0
+    assert m["knee"].increment_rms == pytest.approx(2.0, rel=0.02)
+    assert m["hip"].increment_rms < 1e-3
+    assert command_increment_rms(np.ones(5)) == 0.0
 
 
 def test_shape_errors() -> None:
