@@ -91,6 +91,7 @@ class StagedJob:
         self._job: Iterator[None] | None = None
         self._spent = 0.0
         self.started_at = 0               # caller's step count when the job started
+        self.stages_run = 0               # steps taken of the current (or last) job
         self.last_s = 0.0
         self.max_stage_s = 0.0
 
@@ -100,7 +101,7 @@ class StagedJob:
 
     def start(self, job: Iterator[None], at: int = 0, run: bool = True) -> None:
         """Drop any unfinished job and start ``job``; ``run``: its first stage now."""
-        self._job, self._spent, self.started_at = job, 0.0, at
+        self._job, self._spent, self.started_at, self.stages_run = job, 0.0, at, 0
         if run:
             self.step()
 
@@ -109,6 +110,7 @@ class StagedJob:
         job = self._job
         if job is None:
             return
+        self.stages_run += 1
         t0 = time.perf_counter()
         try:
             next(job)

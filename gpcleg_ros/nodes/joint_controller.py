@@ -151,7 +151,6 @@ class JointControllerNode(GpclegNode):
         self._segments: list[_Segment] = []
         # Realtime: a reference that came while stepping, taken in stages (_reference_stages)
         self._ref_job = common.StagedJob()
-        self._ref_stage = 0               # stages of the waiting reference run so far
         self._prefill_due: _Segment | None = None  # a table whose next rows are due soon
         self._prefill_rows = 0
         self._epoch_ns: int | None = None
@@ -379,7 +378,6 @@ class JointControllerNode(GpclegNode):
             self._accept_reference(msg)
             return
         self._take_backlog()   # an older one still waiting: finish it now
-        self._ref_stage = 0
         self._ref_job.start(self._reference_stages(msg), run=False)
 
     def _reference_stages(self, msg: bytes | JointTrajectory) -> Iterator[None]:
@@ -413,7 +411,6 @@ class JointControllerNode(GpclegNode):
         True when it ran one."""
         if not self._ref_job.busy or self.answered % 2 != self.joint_index % 2:
             return False
-        self._ref_stage += 1
         self._ref_job.step()
         return True
 
@@ -432,15 +429,10 @@ class JointControllerNode(GpclegNode):
         return True
 
     def _accept_reference(self, msg: bytes | JointTrajectory) -> None:
-        """Read, check and store one reference message (refused: counted and reported)."""
-        seg = self._read_reference(msg)
-        if seg is not None:
-            self._add_segment(seg)
-
-    def _read_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
-        """The message as arrays, or None when refused (counted and reported)."""
-        seg = self._decode_reference(msg)
-        return seg if seg is not None and self._plausible_reference(seg) else None
+        """Read, check and store one reference message at once (refused: counted and
+        reported): the stages of _reference_stages in one go."""
+        for _ in self._reference_stages(msg):
+            pass
 
     def _decode_reference(self, msg: bytes | JointTrajectory) -> cv.ReferenceSegment | None:
         """The message as arrays, or None when malformed (counted and reported)."""
@@ -480,10 +472,6 @@ class JointControllerNode(GpclegNode):
                         self.implausible_references % 100 == 0)
             return False
         return True
-
-    def _add_segment(self, seg: cv.ReferenceSegment) -> None:
-        """Interpolate a read reference and lay out its table; answer a deferred state."""
-        self._install_segment(self._segment(seg))
 
     def _segment(self, seg: cv.ReferenceSegment) -> _Segment:
         """A read reference with its spline (no table yet)."""

@@ -96,7 +96,7 @@ def test_realtime_reference_is_read_after_the_next_command(graph, P) -> None:
     stages = []
     for k in range(2, 14):
         state(k)
-        stages.append((ctl._ref_stage, ctl.reference_waiting, len(ctl._segments)))
+        stages.append((ctl._ref_job.stages_run, ctl.reference_waiting, len(ctl._segments)))
         if len(ctl._segments) == 2:
             break
     # After the command of state(k) the hip has answered k + 1 states: its turn when even,
