@@ -34,7 +34,7 @@ setup(
                       "matplotlib"],
     # `pip install .[cluster]`: the population study on a dask.distributed cluster
     # (study --scheduler); the local --workers need nothing more.
-    extras_require={"cluster": ["dask[distributed]>=2024.1"]},
+    extras_require={"cluster": ["dask[distributed]>=2024.1"], "fast": ["numba>=0.60"]},
     zip_safe=False,
     maintainer="gpcleg_ros developers",
     maintainer_email="gpcleg-ros@example.com",

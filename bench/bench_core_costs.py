@@ -1,6 +1,8 @@
 """Core costs: one GPC step, PID step, plant step, feedforward, identification (no ROS).
 
-Run: ``/work/venv/bin/python bench/bench_core_costs.py [--repeats 7]`` (about 30 s).
+Run: ``.venv/bin/python bench/bench_core_costs.py [--repeats 7]`` (about 30 s); with
+``GPCLEG_JIT=off`` in the environment, the pure-Python kernels (core/jit.py; the header names
+the backend that ran).
 
 Each figure is ``timeit``: a loop of ``number`` calls, repeated ``--repeats`` times; printed
 is the median over the repeats of the time per call, in microseconds (the minimum in
@@ -14,9 +16,11 @@ Rows:
 * GPC+I step, the paper's 10 ms design (hip N2 = 22, Nu = 2, T = 1; knee N2 = 17);
 * GPC+I step, the 1 kHz design ``FAST_GPC`` (N2 = 100, Nu = 5, T of order 2 / 3);
 * PID step (the paper's gains);
-* plant step (``LegPlant.step``: 2 / 20 RK4 substeps of 0.5 ms for 1 / 10 ms, sensors on);
+* plant step (``LegPlant.step``: 2 / 20 RK4 substeps of 0.5 ms for 1 / 10 ms, sensors on),
+  and ``LegPlant.advance`` (the same step without building the state records: the hot path
+  of the closed loop and the plant node);
 * ``feedforward_command`` (one joint, one sample), with numpy inputs and as the controller
-  node calls it (phi as a tuple, the four reference rows as lists);
+  node calls it (phi as a tuple, the reference window as its (N2 + 1, 2) array);
 * ``identify_from_arrays`` on 10 s of 1 kHz excitation data (stage 1 and 2, filtering): a
   10 s plan of both joints 4 s, hip alone 3 s, knee alone 3 s (``run_excitation``).
 """
@@ -33,6 +37,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from gpcleg_ros.core import jit
 from gpcleg_ros.core.excitation import (DEFAULT_TRAJECTORY, ExperimentPlan, ExperimentSegment,
                                         run_excitation, single_joint_trajectory)
 from gpcleg_ros.core.gait import GaitReference
@@ -93,7 +98,7 @@ def main() -> None:
         return max(1, int(n * args.scale))
 
     print(f"# bench_core_costs  {time.strftime('%Y-%m-%d %H:%M')}  {machine()}")
-    print(f"# median of {r} repeats, us per call [min]")
+    print(f"# median of {r} repeats, us per call [min]; kernels: {jit.BACKEND}")
     gait = GaitReference()
     rows: list[tuple[str, float, float]] = []
 
@@ -123,15 +128,16 @@ def main() -> None:
         cmd = np.array([5.0, 1.0])
         k = {"n": 0}
 
-        def step(plant=plant, cmd=cmd, k=k) -> None:
-            k["n"] += 1
-            if k["n"] % 2000 == 0:  # keep it near the gait posture, not on a stop
-                plant.reset(q0)
-            plant.step(cmd)
-        n = num(5000 if dt == 0.001 else 1000)
-        med, mn = per_call_us(step, n, r)
-        rows.append((f"plant step, {dt * 1e3:g} ms ({round(dt / 0.0005)} RK4 substeps, "
-                     "sensors on)", med, mn))
+        for name in ("step", "advance"):
+            def step(plant=plant, cmd=cmd, k=k, call=getattr(plant, name)) -> None:
+                k["n"] += 1
+                if k["n"] % 2000 == 0:  # keep it near the gait posture, not on a stop
+                    plant.reset(q0)
+                call(cmd)
+            n = num(5000 if dt == 0.001 else 1000)
+            med, mn = per_call_us(step, n, r)
+            rows.append((f"plant {name}, {dt * 1e3:g} ms ({round(dt / 0.0005)} RK4 substeps, "
+                         "sensors on)", med, mn))
 
     phi = LegParams().phi()
     w4 = gait.sample(np.arange(101) * 0.001)[0]
@@ -141,9 +147,9 @@ def main() -> None:
                               num(20000), r)
         rows.append((f"feedforward_command, {joint} (numpy phi and w)", med, mn))
         pt = tuple(float(x) for x in phi)   # as gpc_controller calls it
-        med, mn = per_call_us(lambda: feedforward_command(pt, model, j, w4[:4].tolist(), 0.001),
+        med, mn = per_call_us(lambda: feedforward_command(pt, model, j, w4, 0.001),
                               num(20000), r)
-        rows.append((f"feedforward_command, {joint} (tuple phi, w[:4].tolist(): the node)",
+        rows.append((f"feedforward_command, {joint} (tuple phi, the window: the node)",
                      med, mn))
 
     # 10 s: both joints 4 s (stage 1), then each joint alone 3 s (stage 2, after its 1 s fade-in).

@@ -1,6 +1,7 @@
 """Lockstep benchmark: the full graph in one process against the same loop in the core alone.
 
-Run: ``/work/venv/bin/python bench/bench_lockstep.py`` (about a minute).
+Run: ``.venv/bin/python bench/bench_lockstep.py`` (about two minutes); ``GPCLEG_JIT=off``
+in the environment runs the pure-Python kernels (core/jit.py; the header names the backend).
 
 Options: ``--sim-s S`` (simulated seconds per run, default 10), ``--repeats N`` (default 3,
 the median is reported), ``--rates 1000,100``, ``--executor events|single``, ``--domain N``
@@ -18,6 +19,10 @@ RK4 0.5 ms) and, at 1 kHz, the same stage-1 feedforward (the config's ``feedforw
 The reference differs in one detail only: the core samples the gait directly, the graph
 Hermite-interpolates the gait_reference's 20 ms grid. Printed: simulated seconds per wall
 second of each, and graph / core.
+
+Then (unless ``--no-experiment``) the wall time of the whole 10-stride
+``experiment --config fast_1khz`` (identification included, bags and report written to a
+temporary directory), in a process of its own as a user runs it.
 """
 
 from __future__ import annotations
@@ -128,9 +133,13 @@ def main() -> int:
     ap.add_argument("--executor", default="events", choices=("events", "single"))
     ap.add_argument("--domain", type=int, default=171)
     ap.add_argument("--profile", default=None, help="cProfile stats file of one 1 kHz graph run")
+    ap.add_argument("--no-experiment", action="store_true",
+                    help="skip timing the 10-stride fast_1khz experiment")
     args = ap.parse_args()
     bl.set_ros_env(args.domain, "OFF")
-    print(f"# bench_lockstep  {time.strftime('%Y-%m-%d %H:%M')}  {bl.machine()}")
+    from gpcleg_ros.core import jit
+    print(f"# bench_lockstep  {time.strftime('%Y-%m-%d %H:%M')}  {bl.machine()}  "
+          f"kernels: {jit.BACKEND}")
     print(f"# {args.sim_s:g} simulated s per run, median of {args.repeats}, executor "
           f"{args.executor}, domain {args.domain} (discovery OFF)")
     if args.profile:
@@ -151,8 +160,25 @@ def main() -> int:
         gm, cm = statistics.median(g), statistics.median(c)
         print(f"| {rate:g} Hz | {gm:.2f} | {cm:.2f} | {100 * gm / cm:.1f} % | "
               f"{1e6 / (gm * rate):.0f} | {1e6 / (cm * rate):.0f} |", flush=True)
+    if not args.no_experiment:
+        print(f"experiment --config fast_1khz, 10 strides, identification included: "
+              f"{experiment_wall_s():.1f} s wall (issue 13's target: < 20 s)", flush=True)
     print(f"(load average after: {os.getloadavg()[0]:.2f})")
     return 0
+
+
+def experiment_wall_s() -> float:
+    """Wall time of ``experiment --config fast_1khz`` (10 strides) in its own process, s."""
+    import subprocess
+    import tempfile
+
+    exe = Path(sys.executable).with_name("experiment")
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        subprocess.run([str(exe), "--config", "fast_1khz", "--output", tmp, "--overwrite"],
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                       timeout=600)
+        return time.perf_counter() - t0
 
 
 if __name__ == "__main__":

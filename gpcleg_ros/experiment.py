@@ -105,8 +105,14 @@ class Phase:
     def spin(self, future: Any, progress: Callable[[], str], timeout_s: float) -> None:
         """Spin every node until ``future`` completes, printing progress once a second.
         KeyboardInterrupt, between two callbacks, once SIGINT/SIGTERM asked to stop (the
-        process's common.ShutdownSignals, installed by main)."""
+        process's common.ShutdownSignals, installed by main).
+
+        The executor's event loop runs in slices of up to a second
+        (``spin_until_future_complete`` on a future that ``future`` or the stop completes),
+        not one ``spin_once`` per callback: measured at 1 kHz, the per-callback return to
+        Python cost 20-30 us of a lockstep step's ~100 (bench/RESULTS.md, session 7)."""
         from rclpy.experimental import EventsExecutor
+        from rclpy.task import Future
 
         from gpcleg_ros.nodes.common import ShutdownSignals
 
@@ -114,19 +120,28 @@ class Phase:
         self.executor = EventsExecutor(context=self.context)
         for n in self.nodes:
             self.executor.add_node(n)
+        wake = Future()
+
+        def finish(*_: object) -> None:
+            if not wake.done():
+                wake.set_result(None)
+        sources = [f for f in (future, signals.stop if signals is not None else None)
+                   if f is not None]
+        for f in sources:
+            f.add_done_callback(finish)
         t0 = time.monotonic()
-        last = 0.0
-        while not future.done():
-            if signals is not None and signals.stop.done():
-                raise KeyboardInterrupt
-            self.executor.spin_once(timeout_sec=0.05)
-            now = time.monotonic()
-            if now - last >= 1.0:
-                last = now
+        try:
+            while not future.done():
+                if signals is not None and signals.stop.done():
+                    raise KeyboardInterrupt
                 print(f"  [{self.name}] {progress()}", flush=True)
-            if now - t0 > timeout_s:
-                raise TimeoutError(f"phase {self.name!r} did not finish within {timeout_s:g} s "
-                                   f"(last: {progress()})")
+                self.executor.spin_until_future_complete(wake, timeout_sec=1.0)
+                if time.monotonic() - t0 > timeout_s:
+                    raise TimeoutError(f"phase {self.name!r} did not finish within "
+                                       f"{timeout_s:g} s (last: {progress()})")
+        finally:
+            for f in sources:
+                f.remove_done_callback(finish)
 
     def close(self) -> None:
         import rclpy

@@ -56,33 +56,42 @@ def simulate(
     horizon = max(max(c.preview_samples for c in controllers), 3)
     t_all = np.arange(n + horizon + 1) * ts
     w_all, _, _ = gait.sample(t_all)
-    out = {k: np.zeros((n, 2)) for k in ("ref", "meas", "true", "u", "eff", "v", "i")}
-    sat = np.zeros((n, 2), dtype=bool)
+    # each joint's reference as its own contiguous column: what the controllers' dot
+    # products read (core/gpc.py)
+    w_cols = [np.ascontiguousarray(w_all[:, j]) for j in range(2)]
     m0 = plant.measure()
     for j, c in enumerate(controllers):
         c.reset(float(m0.q_rad[j]))
-    u = np.zeros(2)
+    ff_phi = tuple(float(x) for x in feedforward.phi) if feedforward is not None else ()
+    ff_models = feedforward.models if feedforward is not None else ()
+    pairs = list(enumerate(controllers))
+    # per step: the plant's values as floats (no records built), stacked once at the end
+    meas_rows, true_rows, u_rows, sat_rows, values = [], [], [], [], []
     for k in range(n):
-        meas = plant.measure()
+        meas = plant.measured_values
         w = w_all[k : k + horizon + 1]
-        for j, c in enumerate(controllers):
-            ff = 0.0
-            if feedforward is not None:
-                ff = feedforward_command(feedforward.phi, feedforward.models[j], j, w, ts)
-            res = c.step(float(meas.q_rad[j]), w[: c.preview_samples + 1, j], ff)
+        u = [0.0, 0.0]
+        sat = [False, False]
+        for j, c in pairs:
+            ff = feedforward_command(ff_phi, ff_models[j], j, w, ts) if ff_phi else 0.0
+            res = c.step(meas[j], w_cols[j][k : k + c.preview_samples + 1], ff)
             u[j] = res.u
-            sat[k, j] = res.saturated
-        out["ref"][k] = w[0]
-        out["meas"][k] = meas.q_rad
-        out["true"][k] = plant.state.q_rad
-        state = plant.step(u)
-        out["u"][k] = u
-        out["eff"][k] = state.effort_Nm
-        out["v"][k] = state.voltage_V
-        out["i"][k] = state.current_A
+            sat[j] = res.saturated
+        meas_rows.append(meas)
+        true_rows.append(plant.values)
+        plant.advance(u)
+        values.append(plant.values)
+        u_rows.append(u)
+        sat_rows.append(sat)
+
+    def cols(rows: list, i: int, dtype: type = float) -> np.ndarray:
+        return np.array(rows, dtype=dtype).reshape(n, -1)[:, i : i + 2].copy()
+    v = np.array(values, dtype=float).reshape(n, -1)
     return LoopResult(
-        t_s=t_all[:n], q_ref_rad=out["ref"], q_meas_rad=out["meas"], q_true_rad=out["true"],
-        command=out["u"], effort_Nm=out["eff"], voltage_V=out["v"], current_A=out["i"], saturated=sat,
+        t_s=t_all[:n], q_ref_rad=w_all[:n].copy(), q_meas_rad=cols(meas_rows, 0),
+        q_true_rad=cols(true_rows, 0), command=cols(u_rows, 0), effort_Nm=v[:, 6:8].copy(),
+        voltage_V=v[:, 8:10].copy(), current_A=v[:, 10:12].copy(),
+        saturated=cols(sat_rows, 0, bool),
     )
 
 

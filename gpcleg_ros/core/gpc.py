@@ -31,6 +31,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from gpcleg_ros.core.jit import kernel, record_maker
 from gpcleg_ros.core.leg import inverse_dynamics, inverse_dynamics_point
 
 
@@ -407,6 +408,9 @@ class ControlOutput:
     reset_reason: str = ""
 
 
+_new_output = record_maker(ControlOutput)
+
+
 class JointController(Protocol):
     """What a controller node drives: one sample in, one command out."""
 
@@ -435,6 +439,77 @@ def check_take_over(new: Any, old: Any) -> None:
                          f"{new.sample_time_s!r}: the signal memory is per sample")
 
 
+_F64 = np.dtype(np.float64)
+
+
+@kernel
+def _gpc_kernel(k: np.ndarray, w: np.ndarray, n1: int, n2: int, yf: np.ndarray, duf: np.ndarray,
+                sy: np.ndarray, su: np.ndarray, t_tail: np.ndarray, y: float, u_ff: float,
+                u_gpc: float, u_i: float, ki_ts: float, u_min: float, u_max: float, b_lo: float,
+                b_hi: float) -> tuple[int, float, bool, float, float, float, float, float,
+                                      float, float]:
+    """One GPC+I sample (:meth:`GpcIController._step`); updates the filtered histories ``yf``
+    and ``duf`` in place.
+
+    Returns (ok, u_sat, saturated, u_fb, u_i_now, u_mem, u_i_mem, u_i_next, kw, w0): ok = -1
+    for a non-finite input (nothing changed), 0 for a non-finite state after the step (the
+    caller recovers), 1 otherwise; u_mem and u_i_mem are the GPC's remembered command and the
+    integral to keep, u_i_next the integral before its bounds, kw = k . w, w0 = w(t)."""
+    kw = float(np.dot(k, w[n1:n2 + 1]))
+    w0 = float(w[0])
+    if not math.isfinite(y + kw + w0 + u_ff):
+        return -1, 0.0, False, 0.0, 0.0, u_gpc, u_i, u_i, kw, w0
+    # yf(t) = y(t) - sum_i t_i yf(t-i)
+    nt = t_tail.size
+    yf[1:] = yf[:-1]
+    yf[0] = y - float(np.dot(t_tail, yf[1:nt + 1])) if nt else y
+    # sy and su cover every entry of yf and duf (padded with zeros, and 0 * NaN = NaN):
+    # a non-finite entry anywhere makes `free` non-finite, which the test below sees.
+    free = float(np.dot(sy, yf)) + float(np.dot(su, duf))
+    du = kw - free
+    u_fb = u_gpc + du
+    err = w0 - y
+    u_i_next = u_i + ki_ts * err
+    u_total = u_fb + u_i + u_ff
+    u_sat = min(max(u_total, u_min), u_max)
+    saturated = u_sat != u_total
+    if saturated:
+        # Anti-windup: the GPC remembers what it could apply; the integrator freezes when
+        # its growth would push the command further into the limit.
+        u_fb = u_sat - u_i - u_ff
+        if (u_total > u_max and err > 0) or (u_total < u_min and err < 0):
+            u_i_next = u_i
+    # Hard bounds (beyond the anti-windup above, which only freezes) so that no finite input
+    # winds the state to absurd values: the integral within the command range (an integral
+    # beyond it is wind-up whatever its cause); the GPC's remembered command within that
+    # range widened by its width on each side, so that it can still cancel an integral and
+    # a feedforward anywhere in the range (clamping it to the range itself would leave the
+    # loop without authority while the integral sits at the opposite limit). Neither binds
+    # in normal operation. Written so that a NaN fails both tests and passes through.
+    width = b_hi - b_lo
+    u_mem = u_fb
+    if u_mem < b_lo - width:
+        u_mem = b_lo - width
+    elif u_mem > b_hi + width:
+        u_mem = b_hi + width
+    u_i_mem = u_i_next
+    if u_i_mem < b_lo:
+        u_i_mem = b_lo
+    elif u_i_mem > b_hi:
+        u_i_mem = b_hi
+    du_applied = u_mem - u_gpc
+    # duf(t) = du(t) - sum_i t_i duf(t-i): shift so duf[0] is the newest (t-1 next step).
+    acc = du_applied - float(np.dot(t_tail, duf[:nt])) if nt else du_applied
+    duf[1:] = duf[:-1]
+    duf[0] = acc
+    # One finiteness test for the whole state (free: yf and the old duf; acc: the new
+    # duf[0]), the values before the bounds (an Inf clamped to a limit is still a fault)
+    # and the command. A sum of finite values can overflow only near 1e308, which is as
+    # unusable as an Inf.
+    ok = 1 if math.isfinite(free + acc + u_fb + u_i_next + u_sat) else 0
+    return ok, u_sat, saturated, u_fb, u_i, u_mem, u_i_mem, u_i_next, kw, w0
+
+
 class GpcIController:
     """GPC + integral compensator for one joint. Allocation-free per step.
 
@@ -447,7 +522,7 @@ class GpcIController:
         self.sample_time_s = params.sample_time_s
         self.preview_samples = params.n2
         d = self.design
-        self._k = d.k
+        self._k = np.ascontiguousarray(d.k, dtype=np.float64)  # one layout for np.dot
         self._t = d.t_poly
         nt = len(d.t_poly) - 1
         # Histories long enough for both the predictor polynomials and the 1/T filters.
@@ -456,6 +531,7 @@ class GpcIController:
         self._yf = np.zeros(len(self._sy))  # yf(t), yf(t-1), ...
         self._duf = np.zeros(len(self._su))  # duf(t-1), duf(t-2), ...
         self._t_tail = d.t_poly[1:].copy()  # t1 .. t_nt
+        self._ki_ts = params.ki_Nm_per_rad_s * params.sample_time_s  # N m/rad per sample
         self.reset(0.0)
 
     def reset(self, y_rad: float, u: float | None = None) -> None:
@@ -540,69 +616,24 @@ class GpcIController:
               b_lo: float, b_hi: float) -> ControlOutput:
         """step() with the command limits (u_min, u_max) and the state bounds (b_lo, b_hi)."""
         p = self.params
-        kw = float(self._k @ w_rad[p.n1 : p.n2 + 1])
-        w0 = float(w_rad[0])
-        if not math.isfinite(y_rad + kw + w0 + u_ff):
+        if type(w_rad) is not np.ndarray or w_rad.dtype != _F64 or not w_rad.flags.c_contiguous:
+            # one memory layout for the dot products: BLAS sums a strided vector in another
+            # order than a contiguous one (last-bit differences between callers otherwise)
+            w_rad = np.ascontiguousarray(w_rad, dtype=np.float64)
+        ok, u_sat, saturated, u_fb, u_i_now, u_mem, u_i_mem, u_i_next, kw, w0 = _gpc_kernel(
+            self._k, w_rad, p.n1, p.n2, self._yf, self._duf, self._sy, self._su, self._t_tail,
+            float(y_rad), float(u_ff), self._u_gpc, self._u_i, self._ki_ts, u_min, u_max, b_lo,
+            b_hi)
+        if ok < 0:
             raise ValueError(f"GPC input not finite: y_rad = {y_rad!r}, reference w(t) = {w0!r}, "
                              f"k . w = {kw!r}, u_ff = {u_ff!r} (state unchanged)")
-        # yf(t) = y(t) - sum_i t_i yf(t-i)
-        yf = self._yf
-        nt = len(self._t_tail)
-        yf[1:] = yf[:-1]
-        yf[0] = y_rad - float(self._t_tail @ yf[1 : nt + 1]) if nt else y_rad
-        # sy and su cover every entry of yf and duf (padded with zeros, and 0 * NaN = NaN):
-        # a non-finite entry anywhere makes `free` non-finite, which the guard below sees.
-        free = float(self._sy @ yf) + float(self._su @ self._duf)
-        du = kw - free
-        u_fb = self._u_gpc + du
-        err = w0 - y_rad
-        u_i_next = self._u_i + p.ki_Nm_per_rad_s * p.sample_time_s * err
-        u_total = u_fb + self._u_i + u_ff
-        u_sat = min(max(u_total, u_min), u_max)
-        saturated = u_sat != u_total
-        if saturated:
-            # Anti-windup: the GPC remembers what it could apply; the integrator freezes when
-            # its growth would push the command further into the limit.
-            u_fb = u_sat - self._u_i - u_ff
-            if (u_total > u_max and err > 0) or (u_total < u_min and err < 0):
-                u_i_next = self._u_i
-        # Hard bounds (beyond the anti-windup above, which only freezes) so that no finite input
-        # winds the state to absurd values: the integral within the command range (an integral
-        # beyond it is wind-up whatever its cause); the GPC's remembered command within that
-        # range widened by its width on each side, so that it can still cancel an integral and
-        # a feedforward anywhere in the range (clamping it to the range itself would leave the
-        # loop without authority while the integral sits at the opposite limit). Neither binds
-        # in normal operation. Written so that a NaN fails both tests and passes through;
-        # conditional expressions cost a third of min/max calls.
-        width = b_hi - b_lo
-        u_mem = u_fb
-        if u_mem < b_lo - width:
-            u_mem = b_lo - width
-        elif u_mem > b_hi + width:
-            u_mem = b_hi + width
-        u_i_mem = u_i_next
-        if u_i_mem < b_lo:
-            u_i_mem = b_lo
-        elif u_i_mem > b_hi:
-            u_i_mem = b_hi
-        du_applied = u_mem - self._u_gpc
         self._u_gpc = u_mem
-        # duf(t) = du(t) - sum_i t_i duf(t-i): shift so duf[0] is the newest (t-1 next step).
-        duf = self._duf
-        acc = du_applied - float(self._t_tail @ duf[:nt]) if nt else du_applied
-        duf[1:] = duf[:-1]
-        duf[0] = acc
-        u_i_now = self._u_i
         self._u_i = u_i_mem
-        # One finiteness test for the whole state (free: yf and the old duf; acc: the new
-        # duf[0]), the values before the bounds (an Inf clamped to a limit is still a fault)
-        # and the command. A sum of finite values can overflow only near 1e308, which is as
-        # unusable as an Inf.
-        if not math.isfinite(free + acc + u_fb + u_i_next + u_sat):
+        if not ok:
             return self._recover(y_rad, u_ff, u_min, u_max, u_fb, u_i_next)
         self._y_last = y_rad
         self._u_last = u_sat - u_ff
-        return ControlOutput(u=u_sat, saturated=saturated, u_feedback=u_fb, u_integral=u_i_now)
+        return _new_output(u_sat, saturated, u_fb, u_i_now, "")
 
     def _recover(self, y_rad: float, u_ff: float, u_min: float, u_max: float, u_fb: float,
                  u_i: float) -> ControlOutput:
@@ -661,20 +692,37 @@ def feedforward_command(
     sample, where numpy's per-call overhead would dominate.
     """
     p = tuple(float(x) for x in phi) if not isinstance(phi, tuple) else phi
-    a, b, c = model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm
+    if type(w_rad) is not np.ndarray or w_rad.dtype != _F64:
+        w_rad = np.asarray(w_rad, dtype=np.float64)
+    return _feedforward_kernel(p, model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm,
+                               joint_index, w_rad, dt_s)
+
+
+@kernel
+def _feedforward_kernel(p: tuple[float, ...], a: float, b: float, c: float, j: int,
+                        w: np.ndarray, dt_s: float) -> float:
+    """:func:`feedforward_command` on floats: ``p`` the nine phi, (a, b, c) the SISO model,
+    ``w`` (m >= 4, 2) rad."""
     h2 = 2.0 * dt_s
-    out = 0.0
-    wq = [[float(w_rad[i][0]), float(w_rad[i][1])] for i in range(4)]
+    w00, w01, w10, w11 = float(w[0, 0]), float(w[0, 1]), float(w[1, 0]), float(w[1, 1])
+    w20, w21, w30, w31 = float(w[2, 0]), float(w[2, 1]), float(w[3, 0]), float(w[3, 1])
     # First derivative at samples 0..2 (one-sided second order at 0, central at 1 and 2).
-    d = [[(-3.0 * wq[0][k] + 4.0 * wq[1][k] - wq[2][k]) / h2 for k in (0, 1)],
-         [(wq[2][k] - wq[0][k]) / h2 for k in (0, 1)],
-         [(wq[3][k] - wq[1][k]) / h2 for k in (0, 1)]]
-    dd = [[(-3.0 * d[0][k] + 4.0 * d[1][k] - d[2][k]) / h2 for k in (0, 1)],
-          [(d[2][k] - d[0][k]) / h2 for k in (0, 1)]]
-    for i in (0, 1):
-        tau = inverse_dynamics_point(p, wq[i][0], wq[i][1], d[i][0], d[i][1], dd[i][0], dd[i][1])
-        j = joint_index
-        out += tau[j] - (a * dd[i][j] + b * d[i][j] + c * wq[i][j])
+    d00 = (-3.0 * w00 + 4.0 * w10 - w20) / h2
+    d01 = (-3.0 * w01 + 4.0 * w11 - w21) / h2
+    d10, d11 = (w20 - w00) / h2, (w21 - w01) / h2
+    d20, d21 = (w30 - w10) / h2, (w31 - w11) / h2
+    dd00 = (-3.0 * d00 + 4.0 * d10 - d20) / h2
+    dd01 = (-3.0 * d01 + 4.0 * d11 - d21) / h2
+    dd10, dd11 = (d20 - d00) / h2, (d21 - d01) / h2
+    t0 = inverse_dynamics_point(p, w00, w01, d00, d01, dd00, dd01)
+    t1 = inverse_dynamics_point(p, w10, w11, d10, d11, dd10, dd11)
+    out = 0.0
+    if j == 0:
+        out += t0[0] - (a * dd00 + b * d00 + c * w00)
+        out += t1[0] - (a * dd10 + b * d10 + c * w10)
+    else:
+        out += t0[1] - (a * dd01 + b * d01 + c * w01)
+        out += t1[1] - (a * dd11 + b * d11 + c * w11)
     return 0.5 * out
 
 

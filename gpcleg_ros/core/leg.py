@@ -29,6 +29,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from gpcleg_ros.core.jit import kernel
+
 #: Joint order everywhere (docs/ARCHITECTURE.md).
 JOINTS: tuple[str, str] = ("hip", "knee")
 
@@ -205,6 +207,7 @@ def inverse_dynamics(phi: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.nda
     return regressor(q, dq, ddq) @ _phi(phi)
 
 
+@kernel
 def inverse_dynamics_point(p: Sequence[float], q1: float, q2: float, dq1: float, dq2: float,
                            a1: float, a2: float) -> tuple[float, float]:
     """:func:`inverse_dynamics` for one state on plain floats (the controllers' hot path).

@@ -38,8 +38,11 @@ Safe state: ``safe[j]`` makes joint j's drive apply 0 V (windings shorted): i = 
 a passive braking torque -r^2 Kt Kb / R q' (not current-limited: it is the motor's own
 short-circuit current, no drive control involved).
 
-Per-step cost is kept low by doing the 2x2 algebra on Python floats (numpy's per-call
-overhead dominates for arrays this small); numpy is used only to build the returned arrays.
+The arithmetic of a period is in core/plant_kernels.py, on Python floats (numpy's per-call
+overhead dominates for arrays this small), compiled by numba when it is installed
+(core/jit.py; the same numbers either way). :meth:`LegPlant.advance` with :attr:`values` and
+:attr:`measured_values` is the hot path: the :class:`PlantState` and :class:`Measurement`
+records (twelve small arrays) are built only when :attr:`state` or :meth:`measure` is read.
 """
 
 from __future__ import annotations
@@ -51,9 +54,11 @@ from typing import Sequence
 
 import numpy as np
 
+from gpcleg_ros.core import plant_kernels as kern
+from gpcleg_ros.core.jit import record_maker
 from gpcleg_ros.core.actuator import DEFAULT_MOTORS, DriveMode, MotorParams
 from gpcleg_ros.core.leg import JOINT_LIMITS_RAD, JOINTS, LegParams
-from gpcleg_ros.core.sensors import Measurement, SensorParams, Sensors
+from gpcleg_ros.core.sensors import Measurement, SensorParams, Sensors, measurement_of
 
 #: Default integration substep, s (see module docstring). 1 ms and 10 ms periods are 2 and 20
 #: substeps.
@@ -91,6 +96,8 @@ class PlantState:
     saturated: np.ndarray
     at_limit: np.ndarray
 
+
+_new_state = record_maker(PlantState)
 
 #: float64 and bool dtypes and the (2,) shape of the fast paths of :meth:`LegPlant.step`.
 _F64 = np.dtype(np.float64)
@@ -209,20 +216,19 @@ class LegPlant:
 
         phi = leg.phi()
         self.phi = phi
-        self._p = tuple(float(x) for x in phi)
         m0, m1 = self.motors
-        self._jr = (m0.reflected_inertia_kgm2, m1.reflected_inertia_kgm2)
-        self._rdamp = (m0.reflected_damping_Nms, m1.reflected_damping_Nms)  # rotor friction r^2 fm
-        # joint viscous friction + rotor viscous friction seen through the gear
-        self._damp = (self._p[5] + m0.reflected_damping_Nms, self._p[6] + m1.reflected_damping_Nms)
-        self._fc = (self._p[7], self._p[8])
-        self._rkt = (m0.torque_per_amp_Nm_A, m1.torque_per_amp_Nm_A)
-        self._kbr = (m0.back_emf_Vs * m0.gear_ratio, m1.back_emf_Vs * m1.gear_ratio)
-        self._res = (m0.resistance_ohm, m1.resistance_ohm)
-        self._imax = (m0.current_limit_A, m1.current_limit_A)
-        self._vmax = (m0.voltage_limit_V, m1.voltage_limit_V)
         self._lo = (float(lim[0, 0]), float(lim[1, 0]))
         self._hi = (float(lim[0, 1]), float(lim[1, 1]))
+        # r^2 Jm, r^2 fm (rotor inertia and friction seen through the gear), r Kt, Kb r
+        self._par = kern.constants(
+            tuple(float(x) for x in phi),
+            (m0.reflected_inertia_kgm2, m1.reflected_inertia_kgm2),
+            (m0.reflected_damping_Nms, m1.reflected_damping_Nms),
+            (m0.torque_per_amp_Nm_A, m1.torque_per_amp_Nm_A),
+            (m0.back_emf_Vs * m0.gear_ratio, m1.back_emf_Vs * m1.gear_ratio),
+            (m0.resistance_ohm, m1.resistance_ohm), (m0.current_limit_A, m1.current_limit_A),
+            (m0.voltage_limit_V, m1.voltage_limit_V), self._lo, self._hi,
+            self.stick_velocity_rad_s)
         self._torque_mode = self.mode is DriveMode.TORQUE
 
         self._sensors = Sensors(sensors, dt_s=self.dt_s, seed=seed)
@@ -237,11 +243,33 @@ class LegPlant:
     @property
     def state(self) -> PlantState:
         """True state at :attr:`time_s` (no sensor effects)."""
+        if self._state is None:
+            (q1, q2, w1, w2, dd1, dd2, e0, e1, v0, v1, i0, i1, sat0, sat1, at0,
+             at1) = self._values
+            self._state = _new_state(
+                self.time_s, np.array((q1, q2)), np.array((w1, w2)), np.array((dd1, dd2)),
+                np.array((e0, e1)), np.array((v0, v1)), np.array((i0, i1)),
+                np.array((sat0, sat1)), np.array((at0, at1)))
         return self._state
+
+    @property
+    def values(self) -> tuple[float, ...]:
+        """:attr:`state` as 16 values, without building the record (the hot paths):
+        q1, q2 rad, dq1, dq2 rad/s, ddq1, ddq2 rad/s^2, effort1, effort2 N m, voltage1,
+        voltage2 V, current1, current2 A (floats), saturated1, saturated2, at_limit1,
+        at_limit2 (bools)."""
+        return self._values
 
     def measure(self) -> Measurement:
         """Sensor reading at :attr:`time_s` (taken once per period, so repeated calls agree)."""
+        if self._measurement is None:
+            self._measurement = measurement_of(self._measured)
         return self._measurement
+
+    @property
+    def measured_values(self) -> tuple[float, float, float, float, float, float]:
+        """:meth:`measure` as six floats (q1, q2 rad, dq1, dq2 rad/s, effort1, effort2 N m)."""
+        return self._measured
 
     def reset(self, q0_rad: Sequence[float] = (0.0, 0.0), dq0_rad_s: Sequence[float] = (0.0, 0.0),
               time_s: float = 0.0, seed: int | None = None) -> PlantState:
@@ -266,8 +294,8 @@ class LegPlant:
         self._cmd = (0.0, 0.0)
         self._safe = (False, False)
         self._sensors.reset(seed=seed)
-        self._finish_period([False, False])
-        return self._state
+        self._finish_period(0)
+        return self.state
 
     def step(self, command: np.ndarray | Sequence[float],
              safe: np.ndarray | Sequence[bool] | None = None) -> PlantState:
@@ -280,6 +308,14 @@ class LegPlant:
         non-finite command, a malformed one (None, str or bytes, another length or shape,
         non-numeric or boolean values) or a malformed ``safe`` (not 2 booleans or 0 / 1).
         """
+        self.advance(command, safe)
+        return self.state
+
+    def advance(self, command: np.ndarray | Sequence[float],
+                safe: np.ndarray | Sequence[bool] | None = None) -> None:
+        """:meth:`step` without building the state record: for the hot paths that read
+        :attr:`values` and :attr:`measured_values` (the records are built on first access
+        to :attr:`state` or :meth:`measure`). Same checks and errors as :meth:`step`."""
         # Fast path for the normal inputs (a float64 (2,) array, a list or tuple of 2 floats);
         # anything else goes through _real_pair, which accepts other real numbers and refuses
         # the rest (str, bytes, None, other shapes, booleans) by name.
@@ -309,310 +345,31 @@ class LegPlant:
             self._safe = _safe_pair(safe)
         self._cmd = (c0, c1)
 
-        q, w = self._q, self._w
-        lo, hi = self._lo, self._hi
-        fc = self._fc
-        h = self.substep_s
-        h2 = 0.5 * h
-        h6 = h / 6.0
-        deriv = self._stage_deriv()
-        touched = [False, False]
-        for _ in range(self._n_sub):
-            lk0, lk1, tf0, tf1, s0, s1 = self._modes()
-            q1, q2, w1, w2 = q[0], q[1], w[0], w[1]
-            # classical RK4 on (q, q') with the modes frozen over the substep
-            a1, a2 = deriv(q1, q2, w1, w2, lk0, lk1, tf0, tf1)
-            b1, b2 = deriv(q1 + h2 * w1, q2 + h2 * w2, w1 + h2 * a1, w2 + h2 * a2, lk0, lk1, tf0, tf1)
-            v1, v2 = w1 + h2 * a1, w2 + h2 * a2
-            c1_, c2_ = deriv(q1 + h2 * v1, q2 + h2 * v2, w1 + h2 * b1, w2 + h2 * b2, lk0, lk1, tf0, tf1)
-            u1, u2 = w1 + h2 * b1, w2 + h2 * b2
-            x1, x2 = w1 + h * c1_, w2 + h * c2_
-            d1, d2 = deriv(q1 + h * u1, q2 + h * u2, x1, x2, lk0, lk1, tf0, tf1)
-            nq1 = q1 + h6 * (w1 + 2.0 * v1 + 2.0 * u1 + x1)
-            nq2 = q2 + h6 * (w2 + 2.0 * v2 + 2.0 * u2 + x2)
-            nw1 = w1 + h6 * (a1 + 2.0 * b1 + 2.0 * c1_ + d1)
-            nw2 = w2 + h6 * (a2 + 2.0 * b2 + 2.0 * c2_ + d2)
-            # zero crossing of a joint with Coulomb friction: stop it, next substep decides
-            if fc[0] > 0.0 and not lk0 and nw1 * s0 < 0.0:
-                nw1 = 0.0
-            if fc[1] > 0.0 and not lk1 and nw2 * s1 < 0.0:
-                nw2 = 0.0
-            # inelastic hard stops: clamp position, zero the velocity into the stop
-            if nq1 >= hi[0]:
-                nq1, touched[0] = hi[0], True
-                nw1 = min(nw1, 0.0)
-            elif nq1 <= lo[0]:
-                nq1, touched[0] = lo[0], True
-                nw1 = max(nw1, 0.0)
-            if nq2 >= hi[1]:
-                nq2, touched[1] = hi[1], True
-                nw2 = min(nw2, 0.0)
-            elif nq2 <= lo[1]:
-                nq2, touched[1] = lo[1], True
-                nw2 = max(nw2, 0.0)
-            q[0], q[1], w[0], w[1] = nq1, nq2, nw1, nw2
         self._k += 1
-        self._finish_period(touched, deriv)
-        return self._state
+        self._finish_period(self._n_sub)
 
     # ------------------------------------------------------------------ internals
-    def _stage_deriv(self):
-        """``_deriv`` for the RK4 stages of this period, as one closure.
-
-        The same arithmetic as ``_deriv`` -> ``_net`` -> ``_motor`` (same operations in the same
-        order, so the results are bit-identical), with the drive branch of each joint (safe,
-        torque, voltage) and the constants bound once per period instead of looked up through
-        three method calls per stage.
-        """
-        p0, p1, p2, p3, p4 = self._p[0], self._p[1], self._p[2], self._p[3], self._p[4]
-        jr0, jr1 = self._jr
-        d0, d1 = self._damp
-        r0, r1 = self._rkt
-        k0, k1 = self._kbr
-        e0, e1 = self._res
-        m0, m1 = self._imax
-        v0, v1 = self._vmax
-        c0, c1 = self._cmd
-        # drive kind per joint: 0 safe (shorted), 1 torque (current-controlled), 2 voltage
-        kind0 = 0 if self._safe[0] else (1 if self._torque_mode else 2)
-        kind1 = 0 if self._safe[1] else (1 if self._torque_mode else 2)
-        i_cmd0 = c0 / r0 if kind0 == 1 else 0.0
-        i_cmd1 = c1 / r1 if kind1 == 1 else 0.0
-        vc0 = -v0 if c0 < -v0 else (v0 if c0 > v0 else c0)
-        vc1 = -v1 if c1 < -v1 else (v1 if c1 > v1 else c1)
-        cos, sin = math.cos, math.sin
-
-        def current(kind: int, emf: float, res: float, i_cmd: float, vmax: float, imax: float,
-                    vc: float) -> float:
-            if kind == 0:
-                return -emf / res
-            if kind == 1:
-                lo = (-vmax - emf) / res
-                hi = (vmax - emf) / res
-                if lo < -imax:
-                    lo = -imax
-                if hi > imax:
-                    hi = imax
-                if lo <= hi:
-                    return lo if i_cmd < lo else (hi if i_cmd > hi else i_cmd)
-                return (vmax - emf) / res if (vmax - emf) / res < -imax else (-vmax - emf) / res
-            i = (vc - emf) / res
-            if i > imax:
-                return (-vmax - emf) / res if res * imax + emf < -vmax else imax
-            if i < -imax:
-                return (vmax - emf) / res if -res * imax + emf > vmax else -imax
-            return i
-
-        def deriv(q1: float, q2: float, w1: float, w2: float, lk0: bool, lk1: bool,
-                  tf0: float, tf1: float) -> tuple[float, float]:
-            c2 = cos(q2)
-            s12 = sin(q1 + q2)
-            hh = -p1 * sin(q2)
-            g2 = p4 * s12
-            # current of each joint (_motor), inlined for the common torque-mode case
-            emf = k0 * w1
-            if kind0 == 1:
-                lo = (-v0 - emf) / e0
-                hi = (v0 - emf) / e0
-                if lo < -m0:
-                    lo = -m0
-                if hi > m0:
-                    hi = m0
-                if lo <= hi:
-                    i0 = lo if i_cmd0 < lo else (hi if i_cmd0 > hi else i_cmd0)
-                else:
-                    i0 = (v0 - emf) / e0 if (v0 - emf) / e0 < -m0 else (-v0 - emf) / e0
-            else:
-                i0 = current(kind0, emf, e0, i_cmd0, v0, m0, vc0)
-            emf = k1 * w2
-            if kind1 == 1:
-                lo = (-v1 - emf) / e1
-                hi = (v1 - emf) / e1
-                if lo < -m1:
-                    lo = -m1
-                if hi > m1:
-                    hi = m1
-                if lo <= hi:
-                    i1 = lo if i_cmd1 < lo else (hi if i_cmd1 > hi else i_cmd1)
-                else:
-                    i1 = (v1 - emf) / e1 if (v1 - emf) / e1 < -m1 else (-v1 - emf) / e1
-            else:
-                i1 = current(kind1, emf, e1, i_cmd1, v1, m1, vc1)
-            t0 = r0 * i0
-            t1 = r1 * i1
-            n1 = t0 - hh * (w2 * w1 + (w1 + w2) * w2) - (p3 * sin(q1) + g2) - d0 * w1
-            n2 = t1 + hh * w1 * w1 - g2 - d1 * w2
-            pc = p1 * c2
-            a11 = p0 + 2.0 * pc + jr0
-            a12 = p2 + pc
-            a22 = p2 + jr1
-            n1 += tf0
-            n2 += tf1
-            if lk0:
-                return 0.0, (0.0 if lk1 else n2 / a22)
-            if lk1:
-                return n1 / a11, 0.0
-            det = a11 * a22 - a12 * a12
-            return (a22 * n1 - a12 * n2) / det, (a11 * n2 - a12 * n1) / det
-
-        return deriv
+    def _kinds(self) -> tuple[int, int]:
+        """Drive kind of each joint for the kernels: safe, torque or voltage."""
+        on = kern.TORQUE if self._torque_mode else kern.VOLTAGE
+        return (kern.SAFE if self._safe[0] else on), (kern.SAFE if self._safe[1] else on)
 
     def _motor(self, j: int, wj: float) -> tuple[float, float, bool]:
         """(current A, voltage V, saturated) of joint j at joint velocity wj, current command."""
-        emf = self._kbr[j] * wj
-        res = self._res[j]
-        if self._safe[j]:
-            return -emf / res, 0.0, False
-        cmd = self._cmd[j]
-        imax = self._imax[j]
-        vmax = self._vmax[j]
-        if self._torque_mode:
-            i_cmd = cmd / self._rkt[j]
-            lo = (-vmax - emf) / res
-            hi = (vmax - emf) / res
-            if lo < -imax:
-                lo = -imax
-            if hi > imax:
-                hi = imax
-            if lo <= hi:
-                i = lo if i_cmd < lo else (hi if i_cmd > hi else i_cmd)
-                return i, res * i + emf, i != i_cmd
-            i = (vmax - emf) / res if (vmax - emf) / res < -imax else (-vmax - emf) / res
-            return i, res * i + emf, True
-        # Voltage mode: the command is clipped to +-vmax; the drive's current limit then lowers
-        # its output to hold +-imax, but never beyond +-vmax: past vmax + R imax of back-EMF
-        # (over-speed) it sits at the supply and the back-EMF current flows, as in torque mode.
-        v = -vmax if cmd < -vmax else (vmax if cmd > vmax else cmd)
-        sat = v != cmd
-        i = (v - emf) / res
-        if i > imax:
-            vi = res * imax + emf
-            if vi < -vmax:
-                return (-vmax - emf) / res, -vmax, True
-            return imax, (vi if vi < v else v), True
-        if i < -imax:
-            vi = -res * imax + emf
-            if vi > vmax:
-                return (vmax - emf) / res, vmax, True
-            return -imax, (vi if vi > v else v), True
-        return i, v, sat
+        par = self._par
+        return kern.motor(self._kinds()[j], par[kern.KBR0 + j] * wj, par[kern.RES0 + j],
+                          self._cmd[j], par[kern.RKT0 + j], par[kern.VMAX0 + j],
+                          par[kern.IMAX0 + j])
 
-    def _net(self, q1: float, q2: float, w1: float, w2: float
-             ) -> tuple[float, float, float, float, float]:
-        """Net non-Coulomb torque (n1, n2) N m and inertia entries (a11, a12, a22) of A."""
-        p = self._p
-        c2 = math.cos(q2)
-        s12 = math.sin(q1 + q2)
-        hh = -p[1] * math.sin(q2)
-        g2 = p[4] * s12
-        rkt = self._rkt
-        t0 = rkt[0] * self._motor(0, w1)[0]
-        t1 = rkt[1] * self._motor(1, w2)[0]
-        n1 = t0 - hh * (w2 * w1 + (w1 + w2) * w2) - (p[3] * math.sin(q1) + g2) - self._damp[0] * w1
-        n2 = t1 + hh * w1 * w1 - g2 - self._damp[1] * w2
-        pc = p[1] * c2
-        return n1, n2, p[0] + 2.0 * pc + self._jr[0], p[2] + pc, p[2] + self._jr[1]
-
-    def _deriv(self, q1: float, q2: float, w1: float, w2: float, lk0: bool, lk1: bool,
-               tf0: float, tf1: float) -> tuple[float, float]:
-        """Joint accelerations with locked joints held (q'' = 0) and Coulomb torques tf added."""
-        n1, n2, a11, a12, a22 = self._net(q1, q2, w1, w2)
-        n1 += tf0
-        n2 += tf1
-        if lk0:
-            return 0.0, (0.0 if lk1 else n2 / a22)
-        if lk1:
-            return n1 / a11, 0.0
-        det = a11 * a22 - a12 * a12
-        return (a22 * n1 - a12 * n2) / det, (a11 * n2 - a12 * n1) / det
-
-    def _modes(self) -> tuple[bool, bool, float, float, float, float]:
-        """Stick/slip/stop mode of each joint at the current state (module docstring).
-
-        Returns (locked0, locked1, tf0, tf1, s0, s1): locked joints are held at q' = 0 (their
-        velocity is set to 0 here); tf is the Coulomb torque applied to a free joint; s its
-        expected direction of motion (for the zero-crossing rule). Mutates self._w.
-        """
-        q, w = self._q, self._w
-        fc, lo, hi = self._fc, self._lo, self._hi
-        eps = self.stick_velocity_rad_s
-        inf = math.inf
-        band = [False, False]
-        blo = [0.0, 0.0]
-        bhi = [0.0, 0.0]
-        tf = [0.0, 0.0]
-        s = [0.0, 0.0]
-        wt = [w[0], w[1]]
-        for j in (0, 1):
-            at_hi = q[j] >= hi[j] and w[j] >= 0.0
-            at_lo = q[j] <= lo[j] and w[j] <= 0.0
-            if at_hi or at_lo or (fc[j] > 0.0 and abs(w[j]) < eps):
-                band[j] = True
-                wt[j] = 0.0
-                # holding torque admissible: |lambda| <= fc (friction), and unbounded on the
-                # side a stop can push (an upper stop pushes negative, a lower one positive)
-                blo[j] = -inf if at_hi else -fc[j]
-                bhi[j] = inf if at_lo else fc[j]
-            else:
-                sj = 1.0 if w[j] > 0.0 else -1.0
-                tf[j] = -fc[j] * sj
-                s[j] = sj
-        if not (band[0] or band[1]):
-            return False, False, tf[0], tf[1], s[0], s[1]
-        n1, n2, a11, a12, a22 = self._net(q[0], q[1], wt[0], wt[1])
-        locked = [band[0], band[1]]
-        for _ in range(2):
-            # holding torque lambda of each locked joint (q'' = 0 there) given the free ones:
-            # A q'' = n + tf + lambda, with tf = 0 on locked joints
-            lam = [0.0, 0.0]
-            if locked[0] and locked[1]:
-                lam = [-n1, -n2]
-            elif locked[0]:
-                lam[0] = a12 * ((n2 + tf[1]) / a22) - n1
-            elif locked[1]:
-                lam[1] = a12 * ((n1 + tf[0]) / a11) - n2
-            worst, excess = -1, 0.0
-            for j in (0, 1):
-                if locked[j]:
-                    e = max(lam[j] - bhi[j], blo[j] - lam[j])
-                    if e > excess:
-                        worst, excess = j, e
-            if worst < 0:
-                break
-            j = worst
-            locked[j] = False
-            if lam[j] > bhi[j]:
-                tf[j], s[j] = bhi[j], -1.0     # pushed negative; friction opposes: +fc
-            else:
-                tf[j], s[j] = blo[j], 1.0
-            # released joints keep their (sub-band) velocity
-        for j in (0, 1):
-            if locked[j]:
-                w[j] = 0.0
-                tf[j] = 0.0
-        return locked[0], locked[1], tf[0], tf[1], s[0], s[1]
-
-    def _finish_period(self, touched: list[bool], deriv=None) -> None:
-        """Evaluate the sample at the end of a period: state record and sensor reading.
-
-        ``deriv``: the period's ``_stage_deriv()`` closure (same result as ``_deriv``)."""
-        lk0, lk1, tf0, tf1, _, _ = self._modes()
-        q1, q2 = self._q
-        w1, w2 = self._w
-        dd1, dd2 = (deriv or self._deriv)(q1, q2, w1, w2, lk0, lk1, tf0, tf1)
-        i0, v0, sat0 = self._motor(0, w1)
-        i1, v1, sat1 = self._motor(1, w2)
-        # effort reaching the link: motor torque minus rotor inertia and rotor friction
-        rd0, rd1 = self._rdamp
-        e0 = self._rkt[0] * i0 - self._jr[0] * dd1 - rd0 * w1
-        e1 = self._rkt[1] * i1 - self._jr[1] * dd2 - rd1 * w2
-        at0 = touched[0] or q1 >= self._hi[0] or q1 <= self._lo[0]
-        at1 = touched[1] or q2 >= self._hi[1] or q2 <= self._lo[1]
-        q = np.array((q1, q2))
-        dq = np.array((w1, w2))
-        effort = np.array((e0, e1))
-        self._state = PlantState(
-            time_s=self.time_s, q_rad=q, dq_rad_s=dq, ddq_rad_s2=np.array((dd1, dd2)),
-            effort_Nm=effort, voltage_V=np.array((v0, v1)), current_A=np.array((i0, i1)),
-            saturated=np.array((sat0, sat1)), at_limit=np.array((at0, at1)))
-        self._measurement = self._sensors.measure(q, effort, dq)
+    def _finish_period(self, n_sub: int) -> None:
+        """Integrate ``n_sub`` substeps (0: none) and take the sample at the end: the state
+        and the sensor reading (as floats; their records are built when first asked for)."""
+        k0, k1 = self._kinds()
+        v = kern.period(self._par, self._q[0], self._q[1], self._w[0], self._w[1],
+                        self._cmd[0], self._cmd[1], k0, k1, n_sub, self.substep_s)
+        self._values = v
+        self._q = [v[0], v[1]]
+        self._w = [v[2], v[3]]
+        self._state = None
+        self._measurement = None
+        self._measured = self._sensors.sample_floats(v[0], v[1], v[6], v[7], v[2], v[3])

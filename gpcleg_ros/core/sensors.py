@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gpcleg_ros.core.jit import kernel, record_maker
+
 #: AS5048A resolution: 14 bit = 16384 counts per revolution (ams datasheet).
 AS5048A_COUNTS_PER_REV = 16384
 
@@ -110,6 +112,7 @@ class Sensors:
         self._step = params.angle_step_rad
         self._angle_std = float(params.angle_noise_std_rad)
         self._effort_std = params.effort_std()
+        self._es = (float(self._effort_std[0]), float(self._effort_std[1]))
         fc = float(params.velocity_cutoff_Hz)
         # Backward-Euler low-pass gain; 1.0 means no filtering.
         self._alpha = 1.0 if fc == 0.0 else self.dt_s / (1.0 / (2.0 * math.pi * fc) + self.dt_s)
@@ -118,36 +121,100 @@ class Sensors:
     def reset(self, seed: int | None = None) -> None:
         """Forget the velocity history; re-seed the noise (``None``: the constructor's seed)."""
         self._rng = np.random.default_rng(self._seed if seed is None else seed)
-        self._q_prev: np.ndarray | None = None
-        self._dq_filt = np.zeros(2)
+        # Noise drawn a block at a time: the same stream as four draws per sample (a
+        # Generator's normals do not depend on how they are requested), at a fraction of the
+        # per-call cost.
+        self._z = np.empty(0)
+        self._zi = 0
+        self._has_prev = False
+        self._q_prev = (0.0, 0.0)
+        self._dq_filt = (0.0, 0.0)
 
     def measure(self, q: np.ndarray, effort: np.ndarray, dq: np.ndarray | None = None) -> Measurement:
         """One sample from true angles q (2,) rad and true effort (2,) N m.
 
         ``dq`` (true velocity, rad/s) is used only when the sensors are disabled.
         """
-        q = np.asarray(q, dtype=float)
-        effort = np.asarray(effort, dtype=float)
+        q1, q2 = (float(x) for x in np.asarray(q, dtype=float))
+        e1, e2 = (float(x) for x in np.asarray(effort, dtype=float))
+        if dq is None:
+            return self.measure_floats(q1, q2, e1, e2)
+        w1, w2 = (float(x) for x in np.asarray(dq, dtype=float))
+        return self.measure_floats(q1, q2, e1, e2, w1, w2)
+
+    def measure_floats(self, q1: float, q2: float, e1: float, e2: float,
+                       w1: float | None = None, w2: float | None = None) -> Measurement:
+        """:meth:`measure` from floats: angles rad, efforts N m, true velocities rad/s."""
+        return measurement_of(self.sample_floats(q1, q2, e1, e2, w1, w2))
+
+    def sample_floats(self, q1: float, q2: float, e1: float, e2: float,
+                      w1: float | None = None, w2: float | None = None
+                      ) -> tuple[float, float, float, float, float, float]:
+        """:meth:`measure_floats` as floats (q1, q2 rad, dq1, dq2 rad/s, e1, e2 N m), for the
+        hot paths that do not need the record."""
         p = self.params
         if not p.enabled:
-            q_m = q.copy()
-            e_m = effort.copy()
-            if dq is not None:
-                self._q_prev = q_m.copy()
-                return Measurement(q_m, np.asarray(dq, dtype=float).copy(), e_m)
+            if w1 is not None:
+                self._has_prev = True
+                self._q_prev = (q1, q2)
+                return q1, q2, w1, w2, e1, e2
+            z0 = z1 = z2 = z3 = 0.0
+            std, step, es0, es1 = 0.0, 0.0, 0.0, 0.0
         else:
-            z = self._rng.standard_normal(4)
-            q_n = q + self._angle_std * z[:2]
-            q_m = np.round(q_n / self._step) * self._step
-            e_m = effort + self._effort_std * z[2:]
-        if self._q_prev is None:
-            raw = np.zeros(2)
-        else:
-            raw = (q_m - self._q_prev) / self.dt_s
-        self._q_prev = q_m.copy()     # own copy: callers may modify what they are given
-        if self._alpha == 1.0:
-            dq_m = raw
-        else:
-            self._dq_filt = self._dq_filt + self._alpha * (raw - self._dq_filt)
-            dq_m = self._dq_filt.copy()
-        return Measurement(q_m, dq_m, e_m)
+            i = self._zi
+            if i + 4 > self._z.size:
+                self._z = self._rng.standard_normal(NOISE_BLOCK)
+                i = 0
+            z0, z1, z2, z3 = self._z[i:i + 4].tolist()
+            self._zi = i + 4
+            std, step = self._angle_std, self._step
+            es0, es1 = self._es
+        qp1, qp2 = self._q_prev
+        f1, f2 = self._dq_filt
+        qm1, qm2, d1, d2, em1, em2, f1, f2 = _sample(
+            q1, q2, e1, e2, z0, z1, z2, z3, std, step, es0, es1, self._has_prev, qp1, qp2,
+            self.dt_s, self._alpha, f1, f2)
+        self._has_prev = True
+        self._q_prev = (qm1, qm2)
+        self._dq_filt = (f1, f2)
+        return qm1, qm2, d1, d2, em1, em2
+
+
+def measurement_of(v: tuple[float, float, float, float, float, float]) -> Measurement:
+    """The :class:`Measurement` of :meth:`Sensors.sample_floats`'s six floats."""
+    return _new_measurement(np.array(v[0:2]), np.array(v[2:4]), np.array(v[4:6]))
+
+
+_new_measurement = record_maker(Measurement)
+
+#: Normals drawn per block, 4 per sample (1 kHz: a block every 0.256 s).
+NOISE_BLOCK = 1024
+
+
+@kernel
+def _sample(q1: float, q2: float, e1: float, e2: float, z0: float, z1: float, z2: float,
+            z3: float, angle_std: float, step: float, es0: float, es1: float, has_prev: bool,
+            qp1: float, qp2: float, dt: float, alpha: float, f1: float, f2: float
+            ) -> tuple[float, float, float, float, float, float, float, float]:
+    """One sensor sample on floats: (q1, q2 rad, dq1, dq2 rad/s, e1, e2 N m, filter state).
+
+    ``step`` 0 means no encoder (angles pass through); z0..z3 are the standard normals of
+    the angle and effort noise; the velocity is the backward difference of the measured
+    angles over ``dt`` (0 without a previous one), low-passed with gain ``alpha`` (1: none)."""
+    qm1 = q1 + angle_std * z0
+    qm2 = q2 + angle_std * z1
+    if step > 0.0:
+        # round half to even, as numpy.round; the angles are finite (within the stops)
+        qm1 = float(round(qm1 / step)) * step
+        qm2 = float(round(qm2 / step)) * step
+    em1 = e1 + es0 * z2
+    em2 = e2 + es1 * z3
+    r1 = r2 = 0.0
+    if has_prev:
+        r1 = (qm1 - qp1) / dt
+        r2 = (qm2 - qp2) / dt
+    if alpha == 1.0:
+        return qm1, qm2, r1, r2, em1, em2, f1, f2
+    f1 = f1 + alpha * (r1 - f1)
+    f2 = f2 + alpha * (r2 - f2)
+    return qm1, qm2, f1, f2, em1, em2, f1, f2

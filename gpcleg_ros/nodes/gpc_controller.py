@@ -127,10 +127,8 @@ class GpcControllerNode(JointControllerNode):
         ctl = self.controller
         if ctl.ff_phi is None:
             return 0.0
-        # The four samples it differentiates, as nested lists of floats (same values; indexing
-        # a list is cheaper than indexing a numpy array element by element).
-        return feedforward_command(ctl.ff_phi_tuple, ctl.ff_model, self.joint_index,
-                                   w_both[:4].tolist(), self.sample_time_s)
+        return feedforward_command(ctl.ff_phi_tuple, ctl.ff_model, self.joint_index, w_both,
+                                   self.sample_time_s)
 
     def controller_summary(self) -> dict[str, object]:
         d = self.controller.design

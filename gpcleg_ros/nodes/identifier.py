@@ -32,6 +32,7 @@ nothing, reports the reason on ``/diagnostics`` (ERROR) and in the log, and exit
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -85,8 +86,11 @@ class IdentifierNode(GpclegNode):
         self._q_start: np.ndarray | None = None
         self._finished = False
         self.bad_states = 0
-        self._reader = cv.JointStateReader(JOINTS, require_effort=True, field="joint_states")
-        self._writers = [cv.CommandWriter(j) for j in JOINTS]
+        # The per-step topics go serialized, as the controllers' (conversions: the CDR fast
+        # path; a message publish cost ~30 us here, measured at 1 kHz).
+        self._reader = cv.RawJointStateReader(JOINTS, require_effort=True, field="joint_states")
+        self._writers = [cv.RawCommandWriter(j) for j in JOINTS]
+        self._ref_grid: np.ndarray | None = None  # the plan's q on the sample grid, (n, 2) rad
         self._pubs = [self.create_publisher(JointState, common.command_topic(j), common.COMMAND_QOS)
                       for j in JOINTS]
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
@@ -100,7 +104,7 @@ class IdentifierNode(GpclegNode):
         if self.config.mode == "experiment":
             self._state_sub = self.create_subscription(JointState, common.JOINT_STATES_TOPIC,
                                                        wrap("/joint_states", self._on_state),
-                                                       common.STATE_SUB_QOS)
+                                                       common.STATE_SUB_QOS, raw=True)
         else:
             # Identify once the executor spins, so errors reach /diagnostics and the future.
             self._bag_timer = common.steady_timer(self, 0.01, wrap("bag", self._identify_bag))
@@ -114,14 +118,28 @@ class IdentifierNode(GpclegNode):
             self._tracking = tracking_controllers(1.0 / self.config.rate_hz)
             for j, c in enumerate(self._tracking):
                 c.reset(float(q[j]))
-        ref = DEFAULT_PLAN.reference(t_s)[0][0]
+        ref = self._plan_reference(t_s)
         if self.config.ramp_s > 0 and t_s < self.config.ramp_s:
             x = t_s / self.config.ramp_s
             s = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)  # quintic smoothstep: C2 blend-in
             ref = self._q_start + s * (ref - self._q_start)
         return np.array([c.step(float(q[j]), ref[j:j + 1]).u for j, c in enumerate(self._tracking)])
 
-    def _on_state(self, msg: JointState) -> None:
+    def _plan_reference(self, t_s: float) -> np.ndarray:
+        """DEFAULT_PLAN's q (2,) rad at experiment time ``t_s``: from the plan evaluated once on
+        the sample grid k / rate_hz when t_s lies on it (as the stamps do in lockstep and
+        paced), else evaluated at t_s (a realtime stamp off the grid). Per sample, evaluating
+        the plan cost ~280 us at 1 kHz (measured), more than the plant's step."""
+        rate = self.config.rate_hz
+        if self._ref_grid is None:
+            n = int(math.ceil(self.config.duration_s * rate)) + 1
+            self._ref_grid = DEFAULT_PLAN.reference(np.arange(n) / rate)[0]
+        k = int(round(t_s * rate))
+        if 0 <= k < len(self._ref_grid) and abs(t_s - k / rate) <= 1e-9:
+            return self._ref_grid[k]
+        return DEFAULT_PLAN.reference(t_s)[0][0]
+
+    def _on_state(self, msg: bytes) -> None:
         if self._finished:
             return
         try:

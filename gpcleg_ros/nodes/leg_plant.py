@@ -325,26 +325,25 @@ class LegPlantNode(GpclegNode):
         stamp = self.stamp_ns
         if self._clock_pub is not None and self.k % self._clock_every == 0:
             self._clock_pub.publish(self._clock_writer.fill(stamp))
-        m = self.plant.measure()
-        st = self.plant.state
-        js = self._js.fill(stamp, m.q_rad, m.dq_rad_s, m.effort_Nm)
+        m = self.plant.measured_values  # floats: no records built on the hot path
+        js = self._js.fill(stamp, m[0:2], m[2:4], m[4:6])
         self._pub_wall = time.perf_counter()
         self._js_pub.publish(js)
         # /motor_states is for recorders and tools: skip the publish cost when nobody listens.
         if self._ms_pub.get_subscription_count():
-            self._ms_pub.publish(self._ms.fill(stamp, st.voltage_V, st.current_A,
-                                               st.effort_Nm))
+            v = self.plant.values
+            self._ms_pub.publish(self._ms.fill(stamp, v[8:10], v[10:12], v[6:8]))
 
     def _integrate(self) -> None:
         """Integrate one period with self.u / self.safe and advance t_k."""
-        state = self.plant.step(self.u, self.safe)
+        self.plant.advance(self.u, self.safe)
         self.k += 1
         self.stamp_ns = self.start_ns + self.k * self.dt_ns
-        sat, lim = state.saturated, state.at_limit
+        v = self.plant.values  # ..., saturated (12, 13), at_limit (14, 15)
         for j in (0, 1):
-            if sat[j]:
+            if v[12 + j]:
                 self.saturated_steps[j] += 1
-            if lim[j]:
+            if v[14 + j]:
                 self.limit_steps[j] += 1
         self._progress += 1
 

@@ -398,8 +398,11 @@ def test_shutdown_slot1_100hz_graph_lockstep_and_experiment(ros_env, tmp_path, w
         [cfg, CONFIG / "lockstep.yaml", forever], ros_env, tmp_path, signal.SIGTERM,
         ready=lambda run: run.proc("composed").has("lockstep started"))
     exp_env = dict(ros_env)
+    # fast_1khz: its identification (47 000 lockstep steps, several seconds) is still running
+    # when the signal comes SETTLE_S after its first progress line; at 100 Hz it can be over.
     experiment = Run("experiment", [Proc("experiment", [
-        _script("experiment"), "--output", str(tmp_path / "study"), "--strides", "2"],
+        _script("experiment"), "--config", "fast_1khz", "--output", str(tmp_path / "study"),
+        "--strides", "2"],
         exp_env, tmp_path)],
         lambda run: run.proc("experiment").has("[identification] t ="), signal.SIGINT,
         expected_rc=130, announces=False,

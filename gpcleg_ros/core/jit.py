@@ -1,0 +1,78 @@
+"""Optional compilation of the core's per-step kernels with numba (``pip install .[fast]``).
+
+The kernels (core/plant_kernels.py, core/gpc.py ``_gpc_kernel``, core/gpc.py
+``feedforward_command``, core/pid.py ``_pid_kernel``) are plain Python on floats, tuples and
+float64 arrays, the subset numba compiles. :func:`kernel` compiles one when numba can be
+imported and returns it unchanged otherwise, so the package runs without numba and numba is
+only an extra. Both give the same numbers, bit for bit (test/core/test_jit.py runs the closed
+loop both ways): numba compiles without ``fastmath`` (no reassociation, no fused multiply-add),
+calls the same libm ``sin`` / ``cos`` as CPython's ``math``, and routes ``np.dot`` to the same
+BLAS ``ddot`` as numpy's ``@``.
+
+Why numba and not hand-written C or vectorised numpy: the loop is sequential (each step needs
+the last), and on (2,)-arrays numpy's per-call overhead is the cost (core/plant.py). Measured
+on this machine (bench/bench_core_costs.py, bench/RESULTS.md session 7): a 1 ms plant step
+35 -> about 2 us and a 1 kHz GPC+I step 7 -> about 2.5 us; numba is a well-kept library,
+wheels exist for every platform ROS 2 Jazzy supports, and the kernels stay readable Python.
+
+``GPCLEG_JIT`` (environment, read once at import): ``auto`` (default; numba if importable),
+``off`` / ``0`` (never: the pure-Python path, e.g. to compare the two), ``on`` / ``1``
+(required: ImportError naming the cause if numba cannot be imported).
+Compiled code is cached on disk (numba's ``cache=True``: next to the module, or in the user's
+cache directory where that is read-only), so only the first run of a process on a machine
+compiles (a few seconds).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_SETTING = os.environ.get("GPCLEG_JIT", "auto").strip().lower()
+if _SETTING not in ("auto", "on", "1", "off", "0"):
+    raise ImportError(f"GPCLEG_JIT = {_SETTING!r}: must be auto, on (1) or off (0)")
+
+_numba: Any = None
+if _SETTING not in ("off", "0"):
+    try:
+        import numba as _numba
+    except ImportError as exc:
+        if _SETTING in ("on", "1"):
+            raise ImportError(f"GPCLEG_JIT = {_SETTING!r} but numba cannot be imported ({exc}); "
+                              "install it with pip install numba (the [fast] extra)") from exc
+
+#: True when the kernels are compiled with numba.
+ENABLED: bool = _numba is not None
+#: What runs the kernels: "numba <version>" or "python".
+BACKEND: str = f"numba {_numba.__version__}" if ENABLED else "python"
+
+
+def kernel(fn: F) -> F:
+    """``fn`` compiled with numba (no fastmath, cached on disk) when :data:`ENABLED`, else
+    ``fn`` itself. The pure-Python function stays reachable as ``.py_func`` either way."""
+    if not ENABLED:
+        fn.py_func = fn  # type: ignore[attr-defined]
+        return fn
+    return _numba.njit(cache=True, nogil=True)(fn)
+
+
+def record_maker(cls: type) -> Callable[..., Any]:
+    """A positional constructor for the frozen dataclass ``cls`` for the per-step hot paths:
+    the same instance as ``cls(*values)`` (values in field order, every field given; no
+    ``__post_init__``), built without the per-field ``object.__setattr__`` of a frozen
+    dataclass's ``__init__`` (measured: a 9-field PlantState 3.0 -> 1.9 us)."""
+    from dataclasses import fields
+
+    names = tuple(f.name for f in fields(cls))
+    new = object.__new__
+
+    def make(*values: Any) -> Any:
+        obj = new(cls)
+        obj.__dict__.update(zip(names, values))
+        return obj
+
+    make.__doc__ = f"{cls.__name__}(*values) without the frozen dataclass's per-field setattr."
+    return make
