@@ -22,7 +22,7 @@ import numpy as np
 from gpcleg_ros.core.closed_loop import Feedforward, LoopResult, simulate
 from gpcleg_ros.core.excitation import DEFAULT_PLAN, run_excitation
 from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S, GaitReference
-from gpcleg_ros.core.gpc import FAST_GPC, PAPER_GPC, GpcIController, SisoModel
+from gpcleg_ros.core.gpc import FAST_GPC, PAPER_GPC, GpcIController
 from gpcleg_ros.core.identification import identify_from_arrays
 from gpcleg_ros.core.leg import PHI_NAMES, LegParams
 from gpcleg_ros.core.metrics import tracking_metrics

@@ -154,7 +154,6 @@ def main() -> int:
         for _ in range(args.repeats):  # interleaved, so both see the same machine load
             w, n = graph_run(rate, args.sim_s, args.executor)
             g.append((n / rate) / w)
-            gus = w / n * 1e6
             w, n = core_run(rate, args.sim_s)
             c.append((n / rate) / w)
         gm, cm = statistics.median(g), statistics.median(c)

@@ -135,6 +135,8 @@ def analyze_bag(path: str | Path, rmse_from_s: float | None = None, *,
     if not (math.isfinite(rmse_from_s) and rmse_from_s >= 0.0):
         raise AnalysisError(f"rmse_from_s={rmse_from_s!r}: must be finite and >= 0 s")
     with bagio.open_bag(path) as bag:
+        bag.preload([joint_states_topic, reference_topic, motor_states_topic]
+                    + [f"/{j}/command" for j in joints])
         js = bagio.read_joint_states(bag, joint_states_topic, joints, time_source)
         ref = bagio.read_gait_reference(bag, reference_topic, joints)
         q_ref, held = ref.sample(js.t_ns)

@@ -218,6 +218,31 @@ class Bag:
             name: TopicSummary(info.msgtype or "", int(info.msgcount))
             for name, info in self._reader.topics.items()
         }
+        self._preloaded: dict[str, list[tuple[int, bytes]]] = {}
+
+    def preload(self, topics: Iterable[str]) -> None:
+        """Read every message of ``topics`` (those present) in one pass and keep their CDR
+        bytes: the readers below then take them from memory. One pass instead of one per
+        topic: the storage is read (and decompressed) once, where the per-step topics are
+        interleaved in every chunk (measured: a 1 kHz run's bag, 4 topics, 2.4 -> 0.9 s)."""
+        wanted = [t for t in topics if t in self.topics and t not in self._preloaded]
+        lists: dict[str, list[tuple[int, bytes]]] = {t: [] for t in wanted}
+        for topic, _, t_ns, raw in self.raw_messages(wanted):
+            lists[topic].append((t_ns, raw))
+        self._preloaded.update(lists)
+
+    def _raw(self, topic: str) -> Iterator[tuple[int, bytes]]:
+        """(receive timestamp ns, CDR bytes) of ``topic``, in timestamp order."""
+        if topic in self._preloaded:
+            yield from self._preloaded[topic]
+            return
+        for _, _, t_ns, raw in self.raw_messages([topic]):
+            yield t_ns, raw
+
+    def deserialize(self, raw: bytes, topic: str) -> Any:
+        """The message object of one CDR message of ``topic``."""
+        assert self._reader is not None, "bag is closed"
+        return self._reader.deserialize(raw, self.topics[topic].msgtype)
 
     def close(self) -> None:
         if self._reader is not None:
@@ -246,6 +271,10 @@ class Bag:
     def messages(self, topic: str) -> Iterator[tuple[int, Any]]:
         """(receive timestamp ns, deserialized message) for ``topic``, in timestamp order."""
         assert self._reader is not None, "bag is closed"
+        if topic in self._preloaded:
+            for t_ns, raw in self._preloaded[topic]:
+                yield t_ns, self.deserialize(raw, topic)
+            return
         conns = [c for c in self._reader.connections if c.topic == topic]
         if not conns:
             self.require(topic)
@@ -288,6 +317,14 @@ def _with_bag(bag_or_path: Bag | str | Path) -> Iterator[Bag]:
     else:
         with open_bag(bag_or_path) as bag:
             yield bag
+
+
+def _fixed_layout(names: Sequence[str], counts: tuple[int, int, int]) -> Any:
+    """conversions.FixedLayoutReader for ``names`` and ``counts`` (imported here: it brings
+    the ROS message packages, which reading other topics does not need)."""
+    from gpcleg_ros.conversions import FixedLayoutReader
+
+    return FixedLayoutReader(names, counts)
 
 
 def _column(values: Any, idx: Sequence[int]) -> np.ndarray:
@@ -349,7 +386,19 @@ def read_joint_states(bag: Bag | str | Path, topic: str = "/joint_states",
         hdr, recv, pos, vel, eff = [], [], [], [], []
         skipped, seen = 0, set()
         cache: dict[tuple[str, ...], list[int] | None] = {}
-        for t_ns, msg in b.messages(topic):
+        n = len(joints)
+        fast = _fixed_layout(joints, (n, n, n))
+        for t_ns, raw in b._raw(topic):
+            got = fast.unpack(raw)
+            if got is not None:  # the plant's own layout: the doubles straight from the bytes
+                hdr.append(got[0])
+                recv.append(t_ns)
+                v = got[1]
+                pos.append(v[:n])
+                vel.append(v[n:2 * n])
+                eff.append(v[2 * n:])
+                continue
+            msg = b.deserialize(raw, topic)
             names = tuple(msg.name)
             if names not in cache:
                 seen.update(names)
@@ -411,7 +460,15 @@ def read_command(bag: Bag | str | Path, joint: str, topic: str | None = None,
     with _with_bag(bag) as b:
         b.require(topic)
         hdr, recv, val, skipped = [], [], [], 0
-        for t_ns, msg in b.messages(topic):
+        fast = _fixed_layout((joint,), (0, 0, 1))
+        for t_ns, raw in b._raw(topic):
+            got = fast.unpack(raw)
+            if got is not None:  # the controllers' own layout
+                hdr.append(got[0])
+                recv.append(t_ns)
+                val.append(got[1][0])
+                continue
+            msg = b.deserialize(raw, topic)
             names = list(msg.name)
             effort = np.asarray(msg.effort, dtype=float)
             if (names and names[0] != joint) or effort.size < 1:

@@ -719,6 +719,27 @@ _STAMP = struct.Struct("<iI")
 _U32 = struct.Struct("<I")
 
 
+class FixedLayoutReader:
+    """Unpacks serialized JointStates written in one fixed layout (the writers above: these
+    ``names`` in this order, (n_position, n_velocity, n_effort) values, empty frame_id), for
+    reading bags of the per-step topics without a deserializer.
+
+    :meth:`unpack` returns (stamp ns, the doubles in field order), or None for any other
+    layout (then deserialize the message). Values are not checked: a bag holds what was sent.
+    """
+
+    def __init__(self, names: Sequence[str], counts: tuple[int, int, int]) -> None:
+        self._t = _Template(names, counts)
+
+    def unpack(self, buf: bytes) -> tuple[int, tuple[float, ...]] | None:
+        t = self._t
+        if not t.match(buf) or t.values is None:
+            return None
+        sec, nanosec = _STAMP.unpack_from(buf, 4)
+        first, values = t.values
+        return sec * NS_PER_S + nanosec, values.unpack_from(buf, first)
+
+
 class RawJointStateReader(JointStateReader):
     """JointStateReader for serialized messages (``raw=True`` subscriptions)."""
 

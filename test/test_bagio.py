@@ -339,3 +339,45 @@ def test_offered_qos_is_written_as_rosbag2_does_and_survives_recovery(tmp_path, 
     assert not rep.complete and 0 < rep.total
     with bagio.open_bag(rep.output) as bag:
         assert bag.offered_qos("/gait_reference") == [qos]
+
+
+@pytest.mark.parametrize("preload", [False, True])
+def test_the_writers_layout_is_read_without_the_deserializer_and_equals_it(
+        tmp_path, monkeypatch, preload):
+    """States and commands in the nodes' own layout are unpacked from their bytes; any other
+    layout (names reordered, an extra joint, a frame_id) is deserialized. Both give the values
+    written, in one pass (preload) or one pass per topic."""
+    recs = []
+    for k in range(60):
+        t = T0 + k * DT
+        if k % 3 == 0:
+            js = bagio.make_joint_state(t, ["knee", "hip"], [-k, k], [-2 * k, 2 * k],
+                                        [-3 * k, 3 * k])
+        elif k % 3 == 1:
+            js = bagio.make_joint_state(t, ["hip", "knee", "ankle"], [k, -k, 9.0],
+                                        [2 * k, -2 * k, 9.0], [3 * k, -3 * k, 9.0])
+        else:  # the plant's layout
+            js = bagio.make_joint_state(t, ["hip", "knee"], [k, -k], [2 * k, -2 * k],
+                                        [3 * k, -3 * k])
+        recs.append(("/joint_states", t, js))
+        recs.append(("/hip/command", t, bagio.make_joint_state(t, ["hip"], effort=[0.5 * k])))
+    bagio.write_bag(tmp_path / "bag", recs)
+    calls = {"n": 0}
+    real = bagio.Bag.deserialize
+
+    def counting(self, raw, topic):
+        calls["n"] += 1
+        return real(self, raw, topic)
+    monkeypatch.setattr(bagio.Bag, "deserialize", counting)
+    with bagio.open_bag(tmp_path / "bag") as bag:
+        if preload:
+            bag.preload(["/joint_states", "/hip/command", "/not/there"])
+        js = bagio.read_joint_states(bag)
+        cmd = bagio.read_command(bag, "hip")
+    k = np.arange(60)
+    np.testing.assert_array_equal(js.t_ns, T0 + k * DT)
+    np.testing.assert_array_equal(js.position, np.column_stack([k, -k]))
+    np.testing.assert_array_equal(js.velocity, np.column_stack([2 * k, -2 * k]))
+    np.testing.assert_array_equal(js.effort, np.column_stack([3 * k, -3 * k]))
+    np.testing.assert_array_equal(cmd.value, 0.5 * k)
+    assert calls["n"] == 40  # the 40 states in other layouts; no command, no plant-layout state

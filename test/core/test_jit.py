@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 # Everything the kernels compute, in one script run once per path: the closed loop at 1 kHz
 # (1 kHz design, feedforward, sensor noise) and at 100 Hz (the paper's design), the plant
