@@ -32,7 +32,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from gpcleg_ros.core.jit import kernel, record_maker
-from gpcleg_ros.core.leg import inverse_dynamics, inverse_dynamics_point
+from gpcleg_ros.core.leg import feedforward_point, inverse_dynamics
 
 
 @dataclass(frozen=True)
@@ -622,8 +622,8 @@ class GpcIController:
             w_rad = np.ascontiguousarray(w_rad, dtype=np.float64)
         ok, u_sat, saturated, u_fb, u_i_now, u_mem, u_i_mem, u_i_next, kw, w0 = _gpc_kernel(
             self._k, w_rad, p.n1, p.n2, self._yf, self._duf, self._sy, self._su, self._t_tail,
-            float(y_rad), float(u_ff), self._u_gpc, self._u_i, self._ki_ts, u_min, u_max, b_lo,
-            b_hi)
+            float(y_rad), float(u_ff), self._u_gpc, self._u_i, self._ki_ts, float(u_min),
+            float(u_max), float(b_lo), float(b_hi))  # floats: one compiled signature
         if ok < 0:
             raise ValueError(f"GPC input not finite: y_rad = {y_rad!r}, reference w(t) = {w0!r}, "
                              f"k . w = {kw!r}, u_ff = {u_ff!r} (state unchanged)")
@@ -694,36 +694,10 @@ def feedforward_command(
     p = tuple(float(x) for x in phi) if not isinstance(phi, tuple) else phi
     if type(w_rad) is not np.ndarray or w_rad.dtype != _F64:
         w_rad = np.asarray(w_rad, dtype=np.float64)
-    return _feedforward_kernel(p, model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm,
-                               joint_index, w_rad, dt_s)
+    return feedforward_point(p, model.inertia_kgm2, model.damping_Nms, model.stiffness_Nm,
+                             joint_index, w_rad, dt_s)
 
 
-@kernel
-def _feedforward_kernel(p: tuple[float, ...], a: float, b: float, c: float, j: int,
-                        w: np.ndarray, dt_s: float) -> float:
-    """:func:`feedforward_command` on floats: ``p`` the nine phi, (a, b, c) the SISO model,
-    ``w`` (m >= 4, 2) rad."""
-    h2 = 2.0 * dt_s
-    w00, w01, w10, w11 = float(w[0, 0]), float(w[0, 1]), float(w[1, 0]), float(w[1, 1])
-    w20, w21, w30, w31 = float(w[2, 0]), float(w[2, 1]), float(w[3, 0]), float(w[3, 1])
-    # First derivative at samples 0..2 (one-sided second order at 0, central at 1 and 2).
-    d00 = (-3.0 * w00 + 4.0 * w10 - w20) / h2
-    d01 = (-3.0 * w01 + 4.0 * w11 - w21) / h2
-    d10, d11 = (w20 - w00) / h2, (w21 - w01) / h2
-    d20, d21 = (w30 - w10) / h2, (w31 - w11) / h2
-    dd00 = (-3.0 * d00 + 4.0 * d10 - d20) / h2
-    dd01 = (-3.0 * d01 + 4.0 * d11 - d21) / h2
-    dd10, dd11 = (d20 - d00) / h2, (d21 - d01) / h2
-    t0 = inverse_dynamics_point(p, w00, w01, d00, d01, dd00, dd01)
-    t1 = inverse_dynamics_point(p, w10, w11, d10, d11, dd10, dd11)
-    out = 0.0
-    if j == 0:
-        out += t0[0] - (a * dd00 + b * d00 + c * w00)
-        out += t1[0] - (a * dd10 + b * d10 + c * w10)
-    else:
-        out += t0[1] - (a * dd01 + b * d01 + c * w01)
-        out += t1[1] - (a * dd11 + b * d11 + c * w11)
-    return 0.5 * out
 
 
 # Paper (Section 4): horizons, models (Phi_1, Phi_2 in the order [a, b, c]) and the lambdas that

@@ -1,9 +1,9 @@
 """Optional compilation of the core's per-step kernels with numba (``pip install .[fast]``).
 
-The kernels (core/plant_kernels.py, core/gpc.py ``_gpc_kernel``, core/gpc.py
-``feedforward_command``, core/pid.py ``_pid_kernel``) are plain Python on floats, tuples and
-float64 arrays, the subset numba compiles. :func:`kernel` compiles one when numba can be
-imported and returns it unchanged otherwise, so the package runs without numba and numba is
+The kernels (core/plant_kernels.py, core/gpc.py ``_gpc_kernel``, core/leg.py
+``inverse_dynamics_point`` and ``feedforward_point``, core/sensors.py ``_sample``) are plain
+Python on floats, tuples and float64 arrays, the subset numba compiles. :func:`kernel`
+compiles one when numba can be imported and returns it unchanged otherwise, so the package runs without numba and numba is
 only an extra. Both give the same numbers, bit for bit (test/core/test_jit.py runs the closed
 loop both ways): numba compiles without ``fastmath`` (no reassociation, no fused multiply-add),
 calls the same libm ``sin`` / ``cos`` as CPython's ``math``, and routes ``np.dot`` to the same
@@ -12,15 +12,18 @@ BLAS ``ddot`` as numpy's ``@``.
 Why numba and not hand-written C or vectorised numpy: the loop is sequential (each step needs
 the last), and on (2,)-arrays numpy's per-call overhead is the cost (core/plant.py). Measured
 on this machine (bench/bench_core_costs.py, bench/RESULTS.md session 7): a 1 ms plant step
-35 -> about 2 us and a 1 kHz GPC+I step 7 -> about 2.5 us; numba is a well-kept library,
+38 -> 11 us (its arithmetic alone, ``LegPlant.advance``, 29 -> 5.6 us), a 1 kHz GPC+I step
+10 -> 3.9 us, a 1 kHz closed-loop step of the core 71 -> 22 us; numba is a well-kept library,
 wheels exist for every platform ROS 2 Jazzy supports, and the kernels stay readable Python.
 
 ``GPCLEG_JIT`` (environment, read once at import): ``auto`` (default; numba if importable),
 ``off`` / ``0`` (never: the pure-Python path, e.g. to compare the two), ``on`` / ``1``
 (required: ImportError naming the cause if numba cannot be imported).
 Compiled code is cached on disk (numba's ``cache=True``: next to the module, or in the user's
-cache directory where that is read-only), so only the first run of a process on a machine
-compiles (a few seconds).
+cache directory where that is read-only), so only the first process on a machine compiles
+(about 10 s). numba keys that cache on the file of each function only, so **a kernel calls
+only kernels of its own module**: a call into another file would keep a stale copy of the
+callee when that file changes.
 """
 
 from __future__ import annotations

@@ -226,6 +226,37 @@ def inverse_dynamics_point(p: Sequence[float], q1: float, q2: float, dq1: float,
     return tau1, tau2
 
 
+@kernel
+def feedforward_point(p: tuple[float, ...], a: float, b: float, c: float, j: int,
+                        w: np.ndarray, dt_s: float) -> float:
+    """core.gpc.feedforward_command on floats: ``p`` the nine phi, (a, b, c) the SISO model
+    (kg m^2, N m s/rad, N m/rad), ``w`` (m >= 4, 2) rad at steps of ``dt_s`` s; N m.
+
+    Here, beside the inverse dynamics it calls, not in core/gpc.py: a kernel calls only
+    kernels of its own module (core/jit.py)."""
+    h2 = 2.0 * dt_s
+    w00, w01, w10, w11 = float(w[0, 0]), float(w[0, 1]), float(w[1, 0]), float(w[1, 1])
+    w20, w21, w30, w31 = float(w[2, 0]), float(w[2, 1]), float(w[3, 0]), float(w[3, 1])
+    # First derivative at samples 0..2 (one-sided second order at 0, central at 1 and 2).
+    d00 = (-3.0 * w00 + 4.0 * w10 - w20) / h2
+    d01 = (-3.0 * w01 + 4.0 * w11 - w21) / h2
+    d10, d11 = (w20 - w00) / h2, (w21 - w01) / h2
+    d20, d21 = (w30 - w10) / h2, (w31 - w11) / h2
+    dd00 = (-3.0 * d00 + 4.0 * d10 - d20) / h2
+    dd01 = (-3.0 * d01 + 4.0 * d11 - d21) / h2
+    dd10, dd11 = (d20 - d00) / h2, (d21 - d01) / h2
+    t0 = inverse_dynamics_point(p, w00, w01, d00, d01, dd00, dd01)
+    t1 = inverse_dynamics_point(p, w10, w11, d10, d11, dd10, dd11)
+    out = 0.0
+    if j == 0:
+        out += t0[0] - (a * dd00 + b * d00 + c * w00)
+        out += t1[0] - (a * dd10 + b * d10 + c * w10)
+    else:
+        out += t0[1] - (a * dd01 + b * d01 + c * w01)
+        out += t1[1] - (a * dd11 + b * d11 + c * w11)
+    return 0.5 * out
+
+
 def forward_dynamics(phi: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """Acceleration q'' = M^-1 (tau - C q' - g - f), rad/s^2, with f using sgn() as in Eq. (5).
 

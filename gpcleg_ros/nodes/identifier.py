@@ -91,6 +91,12 @@ class IdentifierNode(GpclegNode):
         self._reader = cv.RawJointStateReader(JOINTS, require_effort=True, field="joint_states")
         self._writers = [cv.RawCommandWriter(j) for j in JOINTS]
         self._ref_grid: np.ndarray | None = None  # the plan's q on the sample grid, (n, 2) rad
+        if self.config.mode == "experiment" and self.config.excitation != "paper":
+            # here, not in the first step: it takes ~75 ms for the 47 s plan at 1 kHz; at most
+            # the plan's length (a longer experiment evaluates the rest per sample)
+            span_s = min(self.config.duration_s, DEFAULT_PLAN.duration_s)
+            n = int(math.ceil(span_s * self.config.rate_hz)) + 1
+            self._ref_grid = DEFAULT_PLAN.reference(np.arange(n) / self.config.rate_hz)[0]
         self._pubs = [self.create_publisher(JointState, common.command_topic(j), common.COMMAND_QOS)
                       for j in JOINTS]
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
@@ -131,11 +137,9 @@ class IdentifierNode(GpclegNode):
         paced), else evaluated at t_s (a realtime stamp off the grid). Per sample, evaluating
         the plan cost ~280 us at 1 kHz (measured), more than the plant's step."""
         rate = self.config.rate_hz
-        if self._ref_grid is None:
-            n = int(math.ceil(self.config.duration_s * rate)) + 1
-            self._ref_grid = DEFAULT_PLAN.reference(np.arange(n) / rate)[0]
         k = int(round(t_s * rate))
-        if 0 <= k < len(self._ref_grid) and abs(t_s - k / rate) <= 1e-9:
+        if (self._ref_grid is not None and 0 <= k < len(self._ref_grid)
+                and abs(t_s - k / rate) <= 1e-9):
             return self._ref_grid[k]
         return DEFAULT_PLAN.reference(t_s)[0][0]
 

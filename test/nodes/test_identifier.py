@@ -107,3 +107,18 @@ def test_bag_mode_without_a_bag_is_refused(graph, P) -> None:
 
     with pytest.raises(ParameterError, match="bag_path"):
         IdentifierNode(context=graph.ctx, parameter_overrides=P(mode="bag"))
+
+
+def test_the_excitation_reference_is_the_plan_on_and_off_the_sample_grid(graph, SIM,
+                                                                          tmp_path) -> None:
+    """The identifier takes the plan's reference from its precomputed sample grid when a stamp
+    lies on it (lockstep, paced) and evaluates the plan where it does not (a realtime stamp
+    between samples, or past the plan's end): the plan's value either way."""
+    ident = graph.add(IdentifierNode(context=graph.ctx, parameter_overrides=SIM(
+        output=str(tmp_path / "model.yaml"), shutdown_when_done=False,
+        duration_s=DEFAULT_PLAN.duration_s + 5.0)))
+    rate = ident.config.rate_hz
+    for t in (0.0, 1.0 / rate, 0.5, 20.0 + 3.0 / rate, 21.0, DEFAULT_PLAN.duration_s,
+              0.0123, 0.5 + 0.37 / rate, 33.3333, DEFAULT_PLAN.duration_s + 2.0):
+        want = DEFAULT_PLAN.reference(t)[0][0]
+        np.testing.assert_allclose(ident._plan_reference(t), want, rtol=0, atol=1e-12)
