@@ -451,6 +451,32 @@ class CommandSeries:
     t_ns: np.ndarray   # (n,) int64, header stamp = stamp of the state the command answers
     value: np.ndarray  # (n,) N m (torque mode) or V (voltage mode)
     skipped: int = 0   # messages with a wrong joint name or no effort value
+    receive_t_ns: np.ndarray | None = None  # (n,) int64, bag timestamps
+
+
+def applied_command(cmd: CommandSeries, states: JointStates) -> np.ndarray:
+    """The command a real-time plant applied over each state's period, (n,) (NaN before the
+    first): the one answering that state if the bag received it before the next state, else
+    the last one applied. LegPlantNode's rule on the wall clock: a command that answers an
+    older state than the current one is late and never applied (the plant holds the last);
+    the bag's receive times stand in for the plant's. In lockstep every answer is in time,
+    and this is :func:`hold_last`."""
+    if cmd.receive_t_ns is None:
+        raise BagError(f"command series of {cmd.joint!r} has no receive times")
+    n = states.t_ns.size
+    out = np.full(n, np.nan)
+    # the command answering each state, if any (the first of duplicates)
+    pos = np.searchsorted(cmd.t_ns, states.t_ns)
+    has = (pos < cmd.t_ns.size) & (cmd.t_ns[np.minimum(pos, cmd.t_ns.size - 1)] == states.t_ns)
+    idx = np.minimum(pos, cmd.t_ns.size - 1)
+    deadline = np.append(states.receive_t_ns[1:], np.iinfo(np.int64).max)
+    in_time = has & (cmd.receive_t_ns[idx] <= deadline)
+    out[in_time] = cmd.value[idx[in_time]]
+    # a late or missing answer: the last applied command holds
+    last = np.maximum.accumulate(np.where(in_time, np.arange(n), -1))
+    ok = last >= 0
+    out[ok] = out[last[ok]]
+    return out
 
 
 def read_command(bag: Bag | str | Path, joint: str, topic: str | None = None,
@@ -483,7 +509,8 @@ def read_command(bag: Bag | str | Path, joint: str, topic: str | None = None,
         t, _ = _pick_time(np.asarray(hdr, np.int64), np.asarray(recv, np.int64), time_source,
                           f"bag {str(b.path)!r} topic {topic!r}")
         order = np.argsort(t, kind="stable")
-        return CommandSeries(joint, t[order], np.asarray(val)[order], skipped)
+        return CommandSeries(joint, t[order], np.asarray(val)[order], skipped,
+                             np.asarray(recv, np.int64)[order])
 
 
 def hold_last(t_ns: np.ndarray, values: np.ndarray, t_query_ns: np.ndarray) -> np.ndarray:

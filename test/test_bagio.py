@@ -381,3 +381,22 @@ def test_the_writers_layout_is_read_without_the_deserializer_and_equals_it(
     np.testing.assert_array_equal(js.effort, np.column_stack([3 * k, -3 * k]))
     np.testing.assert_array_equal(cmd.value, 0.5 * k)
     assert calls["n"] == 40  # the 40 states in other layouts; no command, no plant-layout state
+
+
+def test_applied_command_follows_the_realtime_plants_rule() -> None:
+    """bagio.applied_command: an answer received before the next state is applied over its
+    state's period; a late one (received after the next state) or a missing one is not, and
+    the last applied command holds; NaN before the first."""
+    ms = 1_000_000
+    states = bagio.JointStates(t_ns=np.arange(6) * ms, position=np.zeros((6, 2)),
+                               velocity=np.zeros((6, 2)), effort=np.zeros((6, 2)),
+                               receive_t_ns=np.arange(6) * ms + 100)
+    # answers to states 1, 2 (late: received after state 3), 3, 5; none for 0 and 4
+    cmd = bagio.CommandSeries("hip", t_ns=np.array([1, 2, 3, 5]) * ms,
+                              value=np.array([10.0, 20.0, 30.0, 50.0]),
+                              receive_t_ns=np.array([1 * ms + 300, 3 * ms + 200, 3 * ms + 400,
+                                                     5 * ms + 300]))
+    got = bagio.applied_command(cmd, states)
+    np.testing.assert_array_equal(got, [np.nan, 10.0, 10.0, 30.0, 30.0, 50.0])
+    with pytest.raises(bagio.BagError, match="no receive times"):
+        bagio.applied_command(bagio.CommandSeries("hip", cmd.t_ns, cmd.value), states)

@@ -340,14 +340,18 @@ DEFAULT_PLAN = ExperimentPlan((
 
 
 def run_excitation(plant: LegPlant, plan: ExperimentPlan | float = DEFAULT_PLAN,
-                   gains: dict[str, tuple[float, float, float]] = DEFAULT_TRACKING_GAINS
-                   ) -> ExcitationRecord:
+                   gains: dict[str, tuple[float, float, float]] = DEFAULT_TRACKING_GAINS,
+                   lost: np.ndarray | None = None) -> ExcitationRecord:
     """Track ``plan.reference`` with PD loops on ``plant`` (torque mode) for the whole plan.
 
     ``plan`` may also be a duration in s: DEFAULT_TRAJECTORY alone (stage 1 only), faded in
     over 1 s. The plant is reset to rest at the first segment's q0 at time 0. Same sample
     semantics as the lockstep graph (core/closed_loop.py): measure at t_k, command from that
     measurement, integrate [t_k, t_k + dt] with it held.
+
+    ``lost`` (n,) bool: the samples a real-time run loses to the machine's stalls. There the
+    PD loops do not run, the plant holds the last command (as LegPlantNode does), and the
+    record leaves the sample out: what the identifier receives on a machine that stalls.
     """
     if not isinstance(plan, ExperimentPlan):
         plan = ExperimentPlan.single(DEFAULT_TRAJECTORY, float(plan))
@@ -364,12 +368,26 @@ def run_excitation(plant: LegPlant, plan: ExperimentPlan | float = DEFAULT_PLAN,
     u = np.zeros((n, 2))
     sat = np.zeros((n, 2), dtype=bool)
     lim = np.zeros((n, 2), dtype=bool)
+    if lost is not None:
+        lost = np.asarray(lost, dtype=bool)
+        if lost.shape != (n,):
+            raise ExcitationError(f"lost has shape {lost.shape}: expected ({n},), one flag per "
+                                  "sample of the plan")
+        if lost[0]:
+            raise ExcitationError("lost[0] is True: the run starts with a sample")
     for k in range(n):
         m = plant.measure()
         q_m[k], e_m[k] = m.q_rad, m.effort_Nm
         lim[k] = plant.state.at_limit
-        for j, c in enumerate(ctl):
-            u[k, j] = c.step(float(m.q_rad[j]), q_ref[k:k + 1, j]).u
+        if lost is not None and lost[k]:
+            u[k] = u[k - 1]   # a stall: the plant holds the last command
+        else:
+            for j, c in enumerate(ctl):
+                u[k, j] = c.step(float(m.q_rad[j]), q_ref[k:k + 1, j]).u
         st = plant.step(u[k])
         sat[k] = st.saturated
+    if lost is not None:
+        keep = ~lost
+        return ExcitationRecord(t[keep], q_ref[keep], q_m[keep], e_m[keep], u[keep], sat[keep],
+                                lim[keep])
     return ExcitationRecord(t, q_ref, q_m, e_m, u, sat, lim)

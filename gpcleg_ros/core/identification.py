@@ -31,6 +31,19 @@ sample backwards before the regression (``effort_shift_samples`` / ``command_shi
 set 0 for inputs that are smooth functions sampled at the same instants as the angles). At
 10 ms this is worth tens of per cent on the viscous terms (test_identification.py).
 
+Real-time records: a plant on the wall clock loses samples (the machine stalls; the states of
+the missed periods are never published) and a bag of it, or of another source, may carry
+stamps that jitter. The stages take such records as they are (:func:`to_uniform_grid`): the
+samples go onto the uniform grid of their period (as they are, when their stamps lie on it
+within MAX_PERIOD_JITTER; else interpolated onto it), a gap up to MAX_FILL_GAP_S is filled
+(angles and efforts by a monotone cubic, scipy's PCHIP, through the measured samples: no
+overshoot next to the effort's jump when control resumes; the command held, as the plant holds
+it) and the filled samples are left out of the fits, in stage 1 with the rows within
+GAP_GUARD_CUTOFF_PERIODS / cutoff_hz of them; a longer gap splits the record into segments, each filtered on its own.
+A segment too short for the filter is skipped and named in the result (``skipped``); only if
+no segment is usable is the identification refused. A uniform record takes the same path as
+before, with the same numbers.
+
 Refusal: :class:`IdentificationError` (a ValueError) with a message naming the problem (too
 few samples, non-finite or mis-shaped data, non-uniform sampling, a parameter whose regressor
 column is not excited or not separable from the others, condition number above the limit).
@@ -44,7 +57,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+from scipy.interpolate import CubicSpline, PchipInterpolator
 from scipy.signal import butter, sosfiltfilt
 
 from gpcleg_ros.core.gpc import SisoModel
@@ -78,6 +91,18 @@ DEFAULT_MIN_INDEPENDENCE = 1.0e-3
 #: Sampling may jitter by at most this fraction of the mean period (the filter assumes uniform
 #: samples; resample irregular data first).
 MAX_PERIOD_JITTER = 0.01
+#: Real-time records (see "Real-time records" in the module docstring): a gap in the samples up
+#: to this long is filled by interpolation; a longer one splits the record into segments,
+#: filtered apart and fitted together. 0.2 s is 40 % of the default excitation's shortest
+#: period contribution (its 2 Hz band): a cubic across it still follows the motion.
+MAX_FILL_GAP_S = 0.2
+#: Stage-1 rows closer than this many cut-off periods (1 / cutoff_hz) to a filled sample are
+#: left out: the effort in a gap is interpolated, and the zero-phase low-pass spreads what the
+#: interpolation got wrong over about +-1 / (2 cut-off). At the default 8 Hz: 62.5 ms. Stage 2
+#: leaves out only the filled samples: its input, the command, is known in a gap (the plant
+#: holds the last one). Chosen from simulated real-time records (test_identification.py,
+#: bench/RESULTS.md session 7): 0.5 kept every phi within 3.7 %, 0.25 within 6.3 %.
+GAP_GUARD_CUTOFF_PERIODS = 0.5
 #: Half a sample: see "Sample timing" in the module docstring.
 ZOH_EFFORT_SHIFT_SAMPLES = 0.5
 ZOH_COMMAND_SHIFT_SAMPLES = -0.5
@@ -191,6 +216,10 @@ class Stage1Result:
     condition_regularized: float
     independence: np.ndarray
     regularization: float
+    #: Segments of a real-time record that could not be used, each with its reason.
+    skipped: tuple[str, ...] = ()
+    #: Grid samples filled by interpolation in the segments used (their rows are left out).
+    filled_samples: int = 0
 
     def as_dict(self) -> dict[str, float]:
         """{PHI_NAMES[i]: phi[i]}."""
@@ -213,6 +242,9 @@ class JointModel:
     residual_rms_Nm: float
     condition_number: float
     n_samples: int
+    #: as in :class:`Stage1Result`
+    skipped: tuple[str, ...] = ()
+    filled_samples: int = 0
 
     def as_array(self) -> np.ndarray:
         """[a, b, c], shape (3,)."""
@@ -279,6 +311,159 @@ def _trim_samples(cutoff_hz: float, dt: float, trim_s: float | None) -> int:
         raise IdentificationError(f"trim_s = {trim_s!r}: must be finite and >= 0 s")
     # at least the 2 samples the 5-point stencil cannot reach
     return max(2, math.ceil(trim_s / dt - 1e-9))
+
+
+# ---------------------------------------------------------------------------- real-time records
+@dataclass(frozen=True)
+class UniformSegment:
+    """One stretch of a record on a uniform grid (:func:`to_uniform_grid`).
+
+    t_s (m,) s at steps of dt_s; smooth: the angle-like series (m, j) (interpolated in gaps);
+    held: the command-like series (m, j) (held in gaps); measured (m,) bool: False where a
+    sample was filled; span_s: (first, last) time, s.
+    """
+
+    t_s: np.ndarray
+    smooth: tuple[np.ndarray, ...]
+    held: tuple[np.ndarray, ...]
+    measured: np.ndarray
+    dt_s: float
+
+    @property
+    def span_s(self) -> tuple[float, float]:
+        return float(self.t_s[0]), float(self.t_s[-1])
+
+
+def to_uniform_grid(t_s: np.ndarray, smooth: tuple[np.ndarray, ...] = (),
+                    held: tuple[np.ndarray, ...] = (), *,
+                    max_fill_gap_s: float = MAX_FILL_GAP_S) -> list[UniformSegment]:
+    """A record with lost samples or jittered stamps as segments on a uniform grid.
+
+    t_s (n,) strictly increasing, s; smooth / held: (n,) or (n, j) series (angles and efforts
+    / commands). The grid step is the spacing without the gaps, fitted. Samples whose stamps lie on the
+    grid within MAX_PERIOD_JITTER of a step stay as they are, at their grid time; otherwise
+    the smooth series are interpolated onto the grid (PCHIP through the samples) and each held
+    sample goes to its nearest grid time. Gaps up to ``max_fill_gap_s`` are filled
+    (smooth series: PCHIP through the measured samples; held ones: the last sample); longer
+    ones split the record. A uniform record comes back as one segment holding the very
+    arrays given. Raises IdentificationError for non-finite or unordered times.
+    """
+    t = _as_series("t_s", t_s, None, None)
+    n = t.size
+    if n < 2:
+        raise IdentificationError(f"t_s has {n} samples: too few samples")
+    sm = [np.asarray(x, dtype=float) for x in smooth]
+    hd = [np.asarray(x, dtype=float) for x in held]
+    d = np.diff(t)
+    if np.any(d <= 0.0):
+        k = int(np.argmax(d <= 0.0))
+        raise IdentificationError(f"t_s is not strictly increasing (t_s[{k}] = {t[k]!r}, "
+                                  f"t_s[{k + 1}] = {t[k + 1]!r})")
+    mean = (t[-1] - t[0]) / (n - 1)
+    if float(np.max(np.abs(d - mean))) <= MAX_PERIOD_JITTER * mean:
+        return [UniformSegment(t, tuple(sm), tuple(hd), np.ones(n, dtype=bool), mean)]
+    # The grid: its step from the spacings without the gaps (the plain median leans towards
+    # the gaps: with 12 % of them, 2e-4 of a step, half a step of drift over 2000 samples),
+    # then step and origin fitted to the samples' grid indices.
+    d0 = float(np.median(d))
+    dt = float(np.median(d[d < 1.5 * d0]))
+    ks = np.rint((t - t[0]) / dt).astype(np.int64)
+    dt, t0 = (float(v) for v in np.polyfit(ks.astype(float), t, 1))
+    r = (t - t0) / dt
+    ks = np.rint(r).astype(np.int64)
+    on_grid = bool(np.max(np.abs(r - ks)) <= MAX_PERIOD_JITTER) and bool(np.all(np.diff(ks) >= 1))
+    # segments: split where consecutive samples are more than max_fill_gap_s apart
+    breaks = np.flatnonzero(np.diff(ks) * dt > max_fill_gap_s + 0.5 * dt)
+    starts = np.concatenate([[0], breaks + 1])
+    ends = np.concatenate([breaks + 1, [n]])
+    out = []
+    for a, b in zip(starts, ends):
+        kk = ks[a:b]
+        grid_k = np.arange(kk[0], kk[-1] + 1)
+        measured = np.zeros(grid_k.size, dtype=bool)
+        measured[kk - kk[0]] = True
+        tg = t0 + grid_k * dt
+        out.append(UniformSegment(
+            tg, tuple(_onto_grid(t[a:b], x[a:b], tg, kk - kk[0], measured, on_grid, False)
+                      for x in sm),
+            tuple(_onto_grid(t[a:b], x[a:b], tg, kk - kk[0], measured, on_grid, True)
+                  for x in hd), measured, dt))
+    return out
+
+
+def _onto_grid(ts: np.ndarray, xs: np.ndarray, tg: np.ndarray, at: np.ndarray,
+               measured: np.ndarray, on_grid: bool, hold: bool) -> np.ndarray:
+    """Samples ``xs`` at times ``ts`` on the grid times ``tg`` (``at``: each sample's nearest
+    grid index): a held series at ``at``, its gaps holding the last sample; a smooth one kept
+    at ``at`` when ``on_grid`` and its gaps filled by a cubic spline, else interpolated by the
+    spline at every grid time."""
+    if hold:
+        # a command belongs to the grid time nearest its stamp (it acts over the period that
+        # starts there), on the grid or not; a lost one is the last command, as the plant holds
+        last = np.maximum.accumulate(np.where(measured, np.arange(tg.size), 0))
+        y = np.empty((tg.size,) + xs.shape[1:])
+        y[at] = xs
+        return y[last]
+    if ts.size < 2:
+        return np.repeat(xs[:1], tg.size, axis=0)
+    if not on_grid:
+        return PchipInterpolator(ts, xs, axis=0)(tg)
+    y = np.empty((tg.size,) + xs.shape[1:])
+    y[at] = xs
+    miss = ~measured
+    if miss.any():
+        # through the samples at their grid times: where they are taken to be
+        y[miss] = PchipInterpolator(tg[at], xs, axis=0)(tg[miss])
+    return y
+
+
+def _guard_mask(measured: np.ndarray, guard_samples: int) -> np.ndarray:
+    """True where no filled sample lies within ``guard_samples``: the rows to fit."""
+    filled = ~measured
+    if not filled.any():
+        return measured.copy()
+    c = np.concatenate([[0], np.cumsum(filled)])
+    i = np.arange(measured.size)
+    lo = np.clip(i - guard_samples, 0, measured.size)
+    hi = np.clip(i + guard_samples + 1, 0, measured.size)
+    return (c[hi] - c[lo]) == 0
+
+
+def _filtered_segments(t_s: np.ndarray, q: np.ndarray, smooth_in: tuple[np.ndarray, ...],
+                       held_in: tuple[np.ndarray, ...], shifts: tuple[float, ...],
+                       what: str, guard_cutoff_periods: float, **filt: float
+                       ) -> tuple[list[tuple[FilteredSignals, np.ndarray]], tuple[str, ...], int]:
+    """estimate_derivatives on each usable segment of a (possibly real-time) record; rows
+    within ``guard_cutoff_periods`` / cutoff_hz of a filled sample are not to be fitted (0:
+    only the filled samples themselves).
+
+    Returns ([(filtered signals, rows to fit (m,) bool)], the skipped segments with their
+    reason, filled samples in the segments used). Inputs come back in the order smooth_in
+    then held_in. Raises the segment's IdentificationError when the record is one segment,
+    an IdentificationError naming every segment when none is usable."""
+    segs = to_uniform_grid(t_s, (q, *smooth_in), held_in)
+    cutoff = float(filt.get("cutoff_hz", DEFAULT_CUTOFF_HZ))
+    used, skipped, filled = [], [], 0
+    for seg in segs:
+        try:
+            f = estimate_derivatives(seg.t_s, seg.smooth[0], *seg.smooth[1:], *seg.held,
+                                     input_shifts_samples=shifts, **filt)
+        except IdentificationError as exc:
+            if len(segs) == 1:
+                raise
+            a, b = seg.span_s
+            skipped.append(f"{what}: segment {a:.3f}-{b:.3f} s ({seg.t_s.size} samples) "
+                           f"skipped: {exc}")
+            continue
+        guard = math.ceil(guard_cutoff_periods / (cutoff * seg.dt_s))
+        rows = _guard_mask(seg.measured, guard)[f.trim:seg.t_s.size - f.trim]
+        filled += int((~seg.measured).sum())
+        used.append((f, rows))
+    if not used:
+        raise IdentificationError(f"{what}: no usable segment in the record ({len(segs)} "
+                                  f"segments, split at gaps over {MAX_FILL_GAP_S:g} s): "
+                                  + "; ".join(skipped))
+    return used, tuple(skipped), filled
 
 
 # ---------------------------------------------------------------------------- filtering
@@ -445,7 +630,7 @@ def identify_stage1(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray, *
     """Stage 1: the nine phi of Eq. (7) by regularised least squares, Eq. (9).
 
     Args:
-        t_s: (n,) uniform sample times, s.
+        t_s: (n,) sample times, s: uniform, or a real-time record (module docstring).
         q_rad: (n, 2) measured model angles (hip, knee), rad.
         effort_Nm: (n, 2) measured torque reaching the links, N m.
         regularization: lambda >= 0 of Eq. (9) (0: ordinary least squares).
@@ -461,17 +646,25 @@ def identify_stage1(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray, *
     """
     q = _as_series("q_rad", q_rad, None, 2)
     e = _as_series("effort_Nm", effort_Nm, q.shape[0], 2)
-    f = estimate_derivatives(t_s, q, e, input_shifts_samples=(effort_shift_samples,),
-                             cutoff_hz=cutoff_hz, filter_order=filter_order, trim_s=trim_s,
-                             min_samples=min_samples)
-    y = regressor(f.q_rad, f.dq_rad_s, f.ddq_rad_s2)
-    # The Coulomb columns (sgn q'_j in row j) get the filtered sub-sample sign (module docstring).
-    for j in range(2):
-        y[:, j, _COULOMB_COLUMNS[j]] = f.sign_dq_filtered[:, j]
-    y = y.reshape(-1, 9)  # rows: hip, knee, hip, ...
-    tau = f.inputs[0].reshape(-1)
-    # Leave out the rows of each joint near its velocity reversals (module docstring).
-    keep = (f.reversal_distance_s >= reversal_guard_s).reshape(-1)
+    segs, skipped, filled = _filtered_segments(
+        t_s, q, (e,), (), (effort_shift_samples,), "stage 1", GAP_GUARD_CUTOFF_PERIODS,
+        cutoff_hz=cutoff_hz,
+        filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
+    ys, taus, keeps = [], [], []
+    for f, rows_ok in segs:
+        y = regressor(f.q_rad, f.dq_rad_s, f.ddq_rad_s2)
+        # The Coulomb columns (sgn q'_j in row j) get the filtered sub-sample sign (module
+        # docstring).
+        for j in range(2):
+            y[:, j, _COULOMB_COLUMNS[j]] = f.sign_dq_filtered[:, j]
+        ys.append(y.reshape(-1, 9))  # rows: hip, knee, hip, ...
+        taus.append(f.inputs[0].reshape(-1))
+        # Leave out the rows of each joint near its velocity reversals (module docstring),
+        # and near a filled gap.
+        keeps.append(((f.reversal_distance_s >= reversal_guard_s)
+                      & rows_ok[:, None]).reshape(-1))
+    y, tau, keep = (np.concatenate(x) if len(x) > 1 else x[0] for x in (ys, taus, keeps))
+    n_used = sum(f.t_s.size for f, _ in segs)
     if int(keep.sum()) < 2 * min_samples:
         raise IdentificationError(
             f"stage 1: too few samples away from velocity reversals: {int(keep.sum())} joint rows "
@@ -483,9 +676,10 @@ def identify_stage1(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray, *
     rows = np.flatnonzero(keep) % 2  # joint of each kept row
     rms = np.array([np.sqrt(np.mean(fit.residual[rows == j] ** 2)) for j in range(2)])
     return Stage1Result(phi=fit.theta, phi_std=fit.std, residual_rms_Nm=rms,
-                        condition_number=fit.cond, n_samples=int(f.t_s.size),
+                        condition_number=fit.cond, n_samples=int(n_used),
                         condition_regularized=fit.cond_reg, independence=fit.independence,
-                        regularization=float(regularization))
+                        regularization=float(regularization), skipped=skipped,
+                        filled_samples=filled)
 
 
 def identify_stage2(t_s: np.ndarray, q_rad_joint: np.ndarray, command_Nm_joint: np.ndarray,
@@ -500,7 +694,7 @@ def identify_stage2(t_s: np.ndarray, q_rad_joint: np.ndarray, command_Nm_joint: 
     """Stage 2: a q'' + b q' + c sin(q) = u for one joint (Eq. 18), regressor [q'', q', sin q].
 
     Args:
-        t_s: (n,) uniform sample times, s.
+        t_s: (n,) sample times, s: uniform, or a real-time record (module docstring).
         q_rad_joint: (n,) measured angle of the joint, rad.
         command_Nm_joint: (n,) joint torque command sent at each sample, N m.
         joint: "hip" or "knee" (names the result and the errors).
@@ -516,12 +710,19 @@ def identify_stage2(t_s: np.ndarray, q_rad_joint: np.ndarray, command_Nm_joint: 
         raise IdentificationError(f"joint = {joint!r}: must be one of {JOINTS}")
     q = _as_series(f"q_rad_joint ({joint})", q_rad_joint, None, None)
     u = _as_series(f"command_Nm_joint ({joint})", command_Nm_joint, q.size, None)
-    f = estimate_derivatives(t_s, q, u, input_shifts_samples=(command_shift_samples,),
-                             cutoff_hz=cutoff_hz, filter_order=filter_order, trim_s=trim_s,
-                             min_samples=min_samples)
-    y = np.column_stack([f.ddq_rad_s2[:, 0], f.dq_rad_s[:, 0], np.sin(f.q_rad[:, 0])])
+    segs, skipped, filled = _filtered_segments(
+        t_s, q, (), (u,), (command_shift_samples,), f"stage 2 ({joint})", 0.0,
+        cutoff_hz=cutoff_hz,
+        filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
+    y = np.concatenate([np.column_stack([f.ddq_rad_s2[:, 0], f.dq_rad_s[:, 0],
+                                         np.sin(f.q_rad[:, 0])])[rows] for f, rows in segs])
+    u_f = np.concatenate([f.inputs[0][:, 0][rows] for f, rows in segs])
+    n_used = sum(f.t_s.size for f, _ in segs)
+    if u_f.size < min_samples:
+        raise IdentificationError(f"stage 2 ({joint}): too few samples away from gaps in the "
+                                  f"record: {u_f.size} rows, need >= {min_samples}")
     names = tuple(f"{joint}.{n}" for n in STAGE2_NAMES)
-    fit = _least_squares(y, f.inputs[0][:, 0], names, regularization, max_condition,
+    fit = _least_squares(y, u_f, names, regularization, max_condition,
                          min_independence, f"stage 2 ({joint})")
     a, b, c = (float(x) for x in fit.theta)
     # A controller cannot be designed on a non-physical model (gpc.SisoModel.validate refuses
@@ -535,7 +736,8 @@ def identify_stage2(t_s: np.ndarray, q_rad_joint: np.ndarray, command_Nm_joint: 
                                   "non-physical model; excite this joint alone (other joint held)")
     return JointModel(joint=joint, inertia_kgm2=a, damping_Nms=b, stiffness_Nm=c, std=fit.std,
                       residual_rms_Nm=float(np.sqrt(np.mean(fit.residual**2))),
-                      condition_number=fit.cond, n_samples=int(f.t_s.size))
+                      condition_number=fit.cond, n_samples=int(n_used), skipped=skipped,
+                      filled_samples=filled)
 
 
 def identify_from_arrays(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray,

@@ -81,6 +81,9 @@ class IdentifierNode(GpclegNode):
         self.models = None
         self.output_path: Path | None = None
         self.pushed: dict[str, bool] = {}
+        #: Segments of a real-time record skipped, each with its reason; filled samples per stage.
+        self.skipped: list[str] = []
+        self.filled: dict[str, int] = {}
         self._records: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []
         self._t0_ns: int | None = None
         self._q_start: np.ndarray | None = None
@@ -187,9 +190,18 @@ class IdentifierNode(GpclegNode):
         except (bagio.BagError, OSError) as exc:
             self._refuse(f"bag {self.config.bag_path!r}: {exc}")
             return
-        u = np.column_stack([bagio.hold_last(c.t_ns, c.value, js.t_ns) for c in cmds])
+        # what the plant applied: an answer it received late it never applied (bagio)
+        u = np.column_stack([bagio.applied_command(c, js) for c in cmds])
         ok = np.all(np.isfinite(u), axis=1)
-        self._identify(js.t_s()[ok], js.position[ok], js.effort[ok], u[ok],
+        if not ok.any():
+            self._refuse(f"bag {self.config.bag_path!r}: no state is answered by a command")
+            return
+        # Time 0 is the experiment's start, the first state the identifier answered (as in
+        # experiment mode), not the bag's first state: a plant recorded while it waited for
+        # the identifier would shift every segment of the plan (measured: -22 % on the hip's
+        # stage-2 damping with 1.5 s of waiting in the bag).
+        t_ns = js.t_ns[ok]
+        self._identify((t_ns - t_ns[0]) * 1e-9, js.position[ok], js.effort[ok], u[ok],
                        f"{int(ok.sum())} samples from {self.config.bag_path}")
 
     # ---- both ---------------------------------------------------------------------------
@@ -206,7 +218,19 @@ class IdentifierNode(GpclegNode):
             self._refuse(f"identification refused ({source}): {exc}")
             return
         self.stage1, self.models = s1, models
+        # A real-time record: what was filled and what could not be used, said once here and
+        # kept on /diagnostics (core/identification.py, "Real-time records").
+        self.skipped = list(s1.skipped) + [x for m in models for x in m.skipped]
+        self.filled = {"stage 1": s1.filled_samples,
+                       **{f"stage 2 {m.joint}": m.filled_samples for m in models}}
+        gaps = ""
+        if any(self.filled.values()) or self.skipped:
+            gaps = ("real-time record: lost samples filled ("
+                    + ", ".join(f"{k} {v}" for k, v in self.filled.items()) + ")"
+                    + "".join(f"; {x}" for x in self.skipped))
+            self.get_logger().warning(gaps)
         header = (f"gpcleg_ros identifier: {source}; excitation {self.config.excitation}\n"
+                  + (f"{gaps}\n" if gaps else "") +
                   f"stage 1 cond(Y^T Y) = {s1.condition_number:.4g}, residual RMS "
                   f"{np.round(s1.residual_rms_Nm, 4).tolist()} N m\n"
                   + "\n".join(f"{n} = {v:.6g} +- {sd:.2g}"
@@ -275,7 +299,12 @@ class IdentifierNode(GpclegNode):
         elif self.stage1 is not None:
             s1 = self.stage1
             level, message = cv.OK, f"model written to {self.output_path}"
+            if self.skipped:
+                level = cv.WARN
+                message += f"; {len(self.skipped)} segment(s) of the record skipped"
             values["condition_number"] = f"{s1.condition_number:.4g}"
+            values.update({f"filled samples, {k}": v for k, v in self.filled.items()})
+            values.update({f"skipped segment {i + 1}": x for i, x in enumerate(self.skipped)})
             values.update({n: f"{v:.6g}" for n, v in zip(PHI_NAMES, s1.phi)})
             values.update({f"pushed {k}": v for k, v in self.pushed.items()})
         else:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -20,6 +22,7 @@ from gpcleg_ros.core.identification import (
 from gpcleg_ros.core.leg import PHI_NAMES, LegParams, inverse_dynamics
 from gpcleg_ros.core.plant import LegPlant
 from gpcleg_ros.core.sensors import SensorParams
+from gpcleg_ros.testing.stalls import stall_mask
 
 PHI = LegParams().phi()
 DT = 0.01
@@ -123,8 +126,14 @@ def test_stage1_refuses_bad_data(clean_record):
         identify_stage1(t, q, bad)
     with pytest.raises(IdentificationError, match="shape"):
         identify_stage1(t, q[:, :1], e)
-    with pytest.raises(IdentificationError, match="not uniform"):
-        identify_stage1(t * (1 + 0.3 * (np.arange(t.size) % 2) / t.size), q, e)
+    # Lost samples are not refused (test_realtime_records_*), but a record with no stretch long
+    # enough for the filter is: 0.5 s kept of every 0.8 s (gaps of 0.3 s split it), each piece
+    # named.
+    chop = (np.arange(t.size) % 80) < 50
+    with pytest.raises(IdentificationError, match=r"no usable segment.*segment 0\.000-0\.490 s"):
+        identify_stage1(t[chop], q[chop], e[chop])
+    with pytest.raises(IdentificationError, match="not strictly increasing"):
+        identify_stage1(t[::-1], q, e)
     with pytest.raises(IdentificationError, match="condition number"):
         identify_stage1(t, q, e, max_condition=1e3)
 
@@ -279,3 +288,56 @@ def test_estimate_derivatives_accuracy_and_shift():
         estimate_derivatives(t, q, cutoff_hz=45.0)
     with pytest.raises(IdentificationError, match="filter_order"):
         estimate_derivatives(t, q, filter_order=0)
+
+
+@pytest.mark.parametrize("jitter", [0.0, 0.004, 0.03])
+def test_realtime_records_identify_within_5_percent_of_the_lockstep_result(noisy_record,
+                                                                           jitter) -> None:
+    """Issue 11: a real-time record (12 % of the samples lost in stalls, the plant holding the
+    command meanwhile; stamps exact, jittered by 0.4 % of a period, or by 3 %: then off the
+    grid and interpolated) gives every phi and every stage-2 coefficient within 5 % of the
+    lockstep record's; the piece after the 0.3 s stall, too short for the filter before the
+    stage-1 window ends, is skipped and named; the filled samples are counted."""
+    rec = noisy_record.full
+    s1, models = identify_from_arrays(rec.t_s, rec.q_meas_rad, rec.effort_meas_Nm,
+                                      rec.command_Nm, plan=DEFAULT_PLAN)
+    rt = run_excitation(LegPlant(sensors=SensorParams(), dt_s=DT, seed=11),
+                        lost=stall_mask(rec.t_s.size, DT, 3, ((20.0, 0.3),)))
+    t, q, e, u = rt.t_s, rt.q_meas_rad, rt.effort_meas_Nm, rt.command_Nm
+    t = t + jitter * DT * np.random.default_rng(4).uniform(-1.0, 1.0, t.size)
+    s1r, mr = identify_from_arrays(t, q, e, u, plan=DEFAULT_PLAN)
+    np.testing.assert_allclose(s1r.phi, s1.phi, rtol=0.05)
+    for a, b in zip(mr, models):
+        np.testing.assert_allclose(a.as_array(), b.as_array(), rtol=0.05)
+    assert s1r.filled_samples > 100 and s1r.n_samples < s1.n_samples
+    assert len(s1r.skipped) == 1, s1r.skipped
+    span = re.search(r"segment (\d+\.\d+)-(\d+\.\d+) s \(70 samples\) skipped: too few",
+                     s1r.skipped[0])
+    assert span and abs(float(span[1]) - 20.30) < 0.01 and abs(float(span[2]) - 20.99) < 0.01
+    assert s1.skipped == () and s1.filled_samples == 0
+
+
+def test_uniform_grid_keeps_measured_samples_and_fills_gaps_as_documented() -> None:
+    """to_uniform_grid: measured samples stay as they are, a short gap is filled (PCHIP: close
+    to the smooth curve and without overshoot; the held series repeats its last sample), a
+    long one splits."""
+    from gpcleg_ros.core.identification import to_uniform_grid
+    t = np.arange(100) * 0.01
+    keep = np.ones(100, dtype=bool)
+    keep[10:13] = False      # 30 ms: filled
+    keep[50:80] = False      # 0.3 s: a split
+    x = 0.5 + t - 2.0 * t ** 2 + t ** 3
+    segs = to_uniform_grid(t[keep], (x[keep],), (x[keep],))
+    assert [(round(s.span_s[0], 6), round(s.span_s[1], 6)) for s in segs] == [(0.0, 0.49),
+                                                                            (0.8, 0.99)]
+    first = segs[0]
+    np.testing.assert_allclose(first.t_s, t[:50], atol=1e-12)
+    assert first.measured.tolist() == keep[:50].tolist()
+    np.testing.assert_array_equal(first.smooth[0][keep[:50]], x[:50][keep[:50]])
+    np.testing.assert_allclose(first.smooth[0][10:13], x[10:13], atol=3e-4)
+    assert np.all(np.diff(first.smooth[0][9:14]) > 0)  # x rises there: no overshoot
+    np.testing.assert_array_equal(first.held[0][10:13], x[9])
+    # a uniform record: one segment, the very arrays
+    one = to_uniform_grid(t, (x,), ())
+    assert len(one) == 1 and one[0].smooth[0] is not None and one[0].measured.all()
+    np.testing.assert_array_equal(one[0].smooth[0], x)

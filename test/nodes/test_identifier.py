@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
 from gpcleg_ros import bagio
 from gpcleg_ros.core.excitation import DEFAULT_PLAN
@@ -122,3 +122,49 @@ def test_the_excitation_reference_is_the_plan_on_and_off_the_sample_grid(graph, 
               0.0123, 0.5 + 0.37 / rate, 33.3333, DEFAULT_PLAN.duration_s + 2.0):
         want = DEFAULT_PLAN.reference(t)[0][0]
         np.testing.assert_allclose(ident._plan_reference(t), want, rtol=0, atol=1e-12)
+
+
+def test_a_realtime_bag_with_lost_samples_identifies_within_5_percent(graph, P, tmp_path) -> None:
+    """Issue 11: a bag of a real-time run (12 % of the states lost in stalls, the plant holding
+    the command meanwhile, one stall of 0.3 s) is identified, not refused: every phi and
+    stage-2 coefficient within 5 % of the same experiment without losses; the stretch it
+    cannot use is named on /diagnostics (WARN) and in the model file."""
+    from gpcleg_ros.core.excitation import run_excitation
+    from gpcleg_ros.core.plant import LegPlant
+    from gpcleg_ros.core.sensors import SensorParams
+    from gpcleg_ros.testing.stalls import stall_mask
+
+    dt = 0.01
+    full = run_excitation(LegPlant(sensors=SensorParams(), dt_s=dt, seed=11))
+    s1, models = identify_from_arrays(full.t_s, full.q_meas_rad, full.effort_meas_Nm,
+                                      full.command_Nm, plan=DEFAULT_PLAN)
+    rt = run_excitation(LegPlant(sensors=SensorParams(), dt_s=dt, seed=11),
+                        lost=stall_mask(full.t_s.size, dt, 3, ((20.0, 0.3),)))
+    t0 = 1_700_000_000_000_000_000
+    records = []
+    for k in range(rt.t_s.size):
+        t = t0 + round(rt.t_s[k] * 1e9)
+        records.append(("/joint_states", t, bagio.make_joint_state(
+            t, JOINTS, rt.q_meas_rad[k], np.zeros(2), rt.effort_meas_Nm[k])))
+        for j, joint in enumerate(JOINTS):
+            records.append((f"/{joint}/command", t,
+                            bagio.make_joint_state(t, [joint], effort=[rt.command_Nm[k, j]])))
+    bagio.write_bag(tmp_path / "rt_bag", records)
+    diags = graph.recorder({"/diagnostics": DiagnosticArray})
+    node = graph.add(IdentifierNode("identifier_rt", context=graph.ctx, parameter_overrides=P(
+        mode="bag", bag_path=str(tmp_path / "rt_bag"), output=str(tmp_path / "rt_model.yaml"),
+        shutdown_when_done=False)))
+    assert graph.spin_future(node.done, timeout_s=60.0)
+    assert node.done.result() is True, node.error
+    models_rt, phi_rt = read_model_file(tmp_path / "rt_model.yaml")
+    np.testing.assert_allclose(phi_rt, s1.phi, rtol=0.05)
+    for m in models:
+        np.testing.assert_allclose(models_rt[m.joint].as_array(), m.as_array(), rtol=0.05)
+    assert node.filled["stage 1"] > 100 and len(node.skipped) == 1
+    assert "segment 20.300-20.990 s" in node.skipped[0]
+    assert "real-time record: lost samples filled" in (tmp_path / "rt_model.yaml").read_text()
+    graph.spin_for(0.3)
+    warn = [s for m in diags.data["/diagnostics"] for s in m.status
+            if "identifier_rt" in s.name and s.level == DiagnosticStatus.WARN]
+    assert warn and "segment(s) of the record skipped" in warn[-1].message
+    assert any(kv.key == "skipped segment 1" and "20.300" in kv.value for kv in warn[-1].values)
