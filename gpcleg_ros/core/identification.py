@@ -39,9 +39,9 @@ within MAX_PERIOD_JITTER; else interpolated onto it), a gap up to MAX_FILL_GAP_S
 (angles and efforts by a monotone cubic, scipy's PCHIP, through the measured samples: no
 overshoot next to the effort's jump when control resumes; the command held, as the plant holds
 it) and the filled samples are left out of the fits, in stage 1 with the rows within
-GAP_GUARD_CUTOFF_PERIODS / cutoff_hz of them; a longer gap splits the record into segments, each filtered on its own.
-A segment too short for the filter is skipped and named in the result (``skipped``); only if
-no segment is usable is the identification refused. A uniform record takes the same path as
+GAP_GUARD_CUTOFF_PERIODS / cutoff_hz of them; a longer gap splits the record into segments,
+each filtered on its own. A segment too short for the filter is skipped and named in the
+result (``skipped``); only if no segment is usable is the identification refused. A uniform record takes the same path as
 before, with the same numbers.
 
 Refusal: :class:`IdentificationError` (a ValueError) with a message naming the problem (too
@@ -93,8 +93,8 @@ DEFAULT_MIN_INDEPENDENCE = 1.0e-3
 MAX_PERIOD_JITTER = 0.01
 #: Real-time records (see "Real-time records" in the module docstring): a gap in the samples up
 #: to this long is filled by interpolation; a longer one splits the record into segments,
-#: filtered apart and fitted together. 0.2 s is 40 % of the default excitation's shortest
-#: period contribution (its 2 Hz band): a cubic across it still follows the motion.
+#: filtered apart and fitted together. 0.2 s is 40 % of the period of the default excitation's
+#: highest frequency (2 Hz): a monotone cubic across it still follows the motion.
 MAX_FILL_GAP_S = 0.2
 #: Stage-1 rows closer than this many cut-off periods (1 / cutoff_hz) to a filled sample are
 #: left out: the effort in a gap is interpolated, and the zero-phase low-pass spreads what the
@@ -340,10 +340,10 @@ def to_uniform_grid(t_s: np.ndarray, smooth: tuple[np.ndarray, ...] = (),
     """A record with lost samples or jittered stamps as segments on a uniform grid.
 
     t_s (n,) strictly increasing, s; smooth / held: (n,) or (n, j) series (angles and efforts
-    / commands). The grid step is the spacing without the gaps, fitted. Samples whose stamps lie on the
-    grid within MAX_PERIOD_JITTER of a step stay as they are, at their grid time; otherwise
-    the smooth series are interpolated onto the grid (PCHIP through the samples) and each held
-    sample goes to its nearest grid time. Gaps up to ``max_fill_gap_s`` are filled
+    / commands). The grid step is the spacing without the gaps, fitted. Samples whose stamps
+    lie on the grid within MAX_PERIOD_JITTER of a step stay as they are, at their grid time;
+    otherwise the smooth series are interpolated onto the grid (PCHIP through the samples) and
+    each held sample goes to its nearest grid time. Gaps up to ``max_fill_gap_s`` are filled
     (smooth series: PCHIP through the measured samples; held ones: the last sample); longer
     ones split the record. A uniform record comes back as one segment holding the very
     arrays given. Raises IdentificationError for non-finite or unordered times.
@@ -395,8 +395,8 @@ def _onto_grid(ts: np.ndarray, xs: np.ndarray, tg: np.ndarray, at: np.ndarray,
                measured: np.ndarray, on_grid: bool, hold: bool) -> np.ndarray:
     """Samples ``xs`` at times ``ts`` on the grid times ``tg`` (``at``: each sample's nearest
     grid index): a held series at ``at``, its gaps holding the last sample; a smooth one kept
-    at ``at`` when ``on_grid`` and its gaps filled by a cubic spline, else interpolated by the
-    spline at every grid time."""
+    at ``at`` when ``on_grid`` and its gaps filled by PCHIP, else interpolated by PCHIP at
+    every grid time."""
     if hold:
         # a command belongs to the grid time nearest its stamp (it acts over the period that
         # starts there), on the grid or not; a lost one is the last command, as the plant holds
@@ -648,8 +648,7 @@ def identify_stage1(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray, *
     e = _as_series("effort_Nm", effort_Nm, q.shape[0], 2)
     segs, skipped, filled = _filtered_segments(
         t_s, q, (e,), (), (effort_shift_samples,), "stage 1", GAP_GUARD_CUTOFF_PERIODS,
-        cutoff_hz=cutoff_hz,
-        filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
+        cutoff_hz=cutoff_hz, filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
     ys, taus, keeps = [], [], []
     for f, rows_ok in segs:
         y = regressor(f.q_rad, f.dq_rad_s, f.ddq_rad_s2)
@@ -712,8 +711,7 @@ def identify_stage2(t_s: np.ndarray, q_rad_joint: np.ndarray, command_Nm_joint: 
     u = _as_series(f"command_Nm_joint ({joint})", command_Nm_joint, q.size, None)
     segs, skipped, filled = _filtered_segments(
         t_s, q, (), (u,), (command_shift_samples,), f"stage 2 ({joint})", 0.0,
-        cutoff_hz=cutoff_hz,
-        filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
+        cutoff_hz=cutoff_hz, filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
     y = np.concatenate([np.column_stack([f.ddq_rad_s2[:, 0], f.dq_rad_s[:, 0],
                                          np.sin(f.q_rad[:, 0])])[rows] for f, rows in segs])
     u_f = np.concatenate([f.inputs[0][:, 0][rows] for f, rows in segs])
