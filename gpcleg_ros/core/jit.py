@@ -79,3 +79,39 @@ def record_maker(cls: type) -> Callable[..., Any]:
 
     make.__doc__ = f"{cls.__name__}(*values) without the frozen dataclass's per-field setattr."
     return make
+
+
+_warmed = False
+
+
+def warm_up() -> float:
+    """Run every kernel once with the argument types the package passes it, so that numba
+    compiles (or loads from its cache) now, not in the first control step: a cold compile
+    takes seconds, and inside a realtime callback that is seconds of lost steps (the plant's
+    watchdog would brake the leg). Once per process; returns the seconds it took (0 after the
+    first call, and without numba). Called by every node at construction (nodes/base.py)."""
+    global _warmed
+    if _warmed or not ENABLED:
+        _warmed = True
+        return 0.0
+    import time
+
+    import numpy as np
+
+    from gpcleg_ros.core.gpc import FAST_GPC, GpcIController, feedforward_command
+    from gpcleg_ros.core.leg import LegParams
+    from gpcleg_ros.core.plant import LegPlant
+
+    t0 = time.perf_counter()
+    plant = LegPlant(dt_s=0.001)
+    plant.advance([0.0, 0.0])
+    plant.state  # noqa: B018 - the records too
+    plant._motor(0, 0.0)
+    ctl = GpcIController(*FAST_GPC["hip"])
+    w = np.zeros((ctl.preview_samples + 1, 2))
+    ctl.step(0.0, np.ascontiguousarray(w[:, 0]), 0.0)
+    phi = tuple(float(x) for x in LegParams().phi())
+    feedforward_command(phi, FAST_GPC["hip"][0], 0, w, 0.001)  # a C-contiguous window
+    feedforward_command(phi, FAST_GPC["hip"][0], 0, w[::2], 0.001)  # any other layout
+    _warmed = True
+    return time.perf_counter() - t0

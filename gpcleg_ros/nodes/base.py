@@ -35,6 +35,7 @@ from rclpy.parameter import Parameter
 from rclpy.parameter_service import ParameterService
 
 from gpcleg_ros import parameters
+from gpcleg_ros.core import jit
 from gpcleg_ros.nodes import numpy_cache
 from gpcleg_ros.parameters import ParameterError
 
@@ -64,6 +65,8 @@ class GpclegNode(Node):
         super().__init__(node_name, start_parameter_services=False, **kwargs)
         # Memory flat from the first step on (numpy_cache.py, issue 14).
         numpy_cache.fill()
+        # The compiled kernels compiled or loaded now, not in the first control step.
+        jit.warm_up()
         self._parameter_trial = False
         if start_parameter_services:
             self._parameter_service = BatchParameterService(self)

@@ -150,3 +150,41 @@ def test_gpcleg_jit_selects_the_path_and_refuses_a_typo() -> None:
     out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "GPCLEG_JIT": "off"},
                          capture_output=True, text=True, check=True, timeout=120)
     assert len(json.loads(out.stdout)) == 2
+
+
+def test_warm_up_compiles_every_signature_the_loop_uses() -> None:
+    """jit.warm_up (every node calls it at construction) leaves nothing to compile in the
+    loop: after it, the closed loop at 1 kHz with feedforward, the plant in both drive modes
+    and the controllers add no signature to any kernel (a compile inside a realtime step
+    would stall it for seconds)."""
+    code = r"""
+import numpy as np
+from dataclasses import replace
+from gpcleg_ros.core import jit, plant_kernels as pk, sensors, gpc, leg
+from gpcleg_ros.core.actuator import DriveMode
+from gpcleg_ros.core.closed_loop import Feedforward, simulate
+from gpcleg_ros.core.gait import GaitReference
+from gpcleg_ros.core.plant import LegPlant
+from gpcleg_ros.core.sensors import SensorParams
+assert jit.ENABLED
+kernels = [pk.motor, pk.net, pk.modes, pk.period, sensors._sample, gpc._gpc_kernel,
+           leg.inverse_dynamics_point, leg.feedforward_point]
+assert jit.warm_up() > 0.0 and jit.warm_up() == 0.0
+before = [len(k.signatures) for k in kernels]
+ctls = [gpc.GpcIController(gpc.FAST_GPC[j][0], replace(gpc.FAST_GPC[j][1], u_min=-60, u_max=60))
+        for j in ("hip", "knee")]
+ff = Feedforward(leg.LegParams().phi(), (gpc.FAST_GPC["hip"][0], gpc.FAST_GPC["knee"][0]))
+simulate(ctls, LegPlant(dt_s=0.001, sensors=SensorParams()), GaitReference(), 0.3, ff)
+for mode in (DriveMode.TORQUE, DriveMode.VOLTAGE):
+    p = LegPlant(dt_s=0.01, mode=mode, sensors=SensorParams(enabled=False))
+    p.step(np.array([3.0, -1.0]), np.array([True, False]))
+    p.measure()
+gpc.feedforward_command(tuple(leg.LegParams().phi().tolist()), gpc.FAST_GPC["knee"][0], 1,
+                        np.zeros((101, 2))[:, :], 0.001)
+after = [len(k.signatures) for k in kernels]
+print(before, after)
+assert after == before, (before, after)
+"""
+    out = subprocess.run([sys.executable, "-c", code], env={**os.environ, "GPCLEG_JIT": "on"},
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
