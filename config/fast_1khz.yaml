@@ -135,7 +135,8 @@ identifier:
   ros__parameters:
     # Answers every state for both joints while it runs, like the two controllers: run it
     # instead of them, at the plant's rate (torque command mode).
-    mode: experiment               # experiment | bag
+    mode: experiment               # experiment | listen (walking, closed loop) | bag
+    bag_data: excitation           # mode bag: excitation | walking
     rate_hz: 1000.0
     excitation: fourier            # fourier (core excitation.DEFAULT_PLAN) | paper (Eqs. 30-31)
     duration_s: 47.0               # the whole plan: 21 s both joints, 13 s hip alone, 13 s knee alone

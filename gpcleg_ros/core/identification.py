@@ -53,7 +53,7 @@ No result is returned then.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -220,6 +220,10 @@ class Stage1Result:
     skipped: tuple[str, ...] = ()
     #: Grid samples filled by interpolation in the segments used (their rows are left out).
     filled_samples: int = 0
+    #: (9,) |phi(first half) - phi(second half)| / |phi| of the record, when computed
+    #: (identify_from_walking): an uncertainty that includes what the residuals' whiteness
+    #: assumption in phi_std leaves out.
+    split_spread: np.ndarray | None = None
 
     def as_dict(self) -> dict[str, float]:
         """{PHI_NAMES[i]: phi[i]}."""
@@ -783,3 +787,163 @@ def identify_from_arrays(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarr
         m = window(name, True)
         models.append(identify_stage2(t[m], q[m, j], u[m, j], name, **s2_only, **common))
     return s1, (models[0], models[1])
+
+
+# ---------------------------------------------------------------------------- from walking
+ROTOR_NAMES = ("rotor_inertia_kgm2", "rotor_damping_Nms")
+#: identify_from_walking refuses a parameter whose estimates from the two halves of the
+#: record differ by more than this fraction of its estimate from the whole: the data do not
+#: determine it. Measured (test_identification.py, 100 Hz and 1 kHz): walking 12 - 47 s and
+#: the designed excitation at most 2.1 %; the hip moving alone with the knee held, the knee's
+#: terms 15 - 32 % (phi7 then came out +203 % with a phi_std of 5 %).
+MAX_SPLIT_SPREAD = 0.10
+
+
+@dataclass(frozen=True)
+class RotorFit:
+    """One joint's motor as the joint sees it, from command - effort = Jr q'' + rd q'.
+
+    inertia_kgm2 (r^2 Jm), damping_Nms (r^2 fm); std (2,) in that order; residual_rms_Nm;
+    condition_number of the (m, 2) regressor [q'', q']; n_samples; as Stage1Result for
+    skipped and filled_samples.
+    """
+
+    joint: str
+    inertia_kgm2: float
+    damping_Nms: float
+    std: np.ndarray
+    residual_rms_Nm: float
+    condition_number: float
+    n_samples: int
+    skipped: tuple[str, ...] = ()
+    filled_samples: int = 0
+
+
+def identify_rotor(t_s: np.ndarray, q_rad_joint: np.ndarray, effort_Nm_joint: np.ndarray,
+                   command_Nm_joint: np.ndarray, joint: str, *,
+                   cutoff_hz: float = DEFAULT_CUTOFF_HZ, filter_order: int = DEFAULT_FILTER_ORDER,
+                   trim_s: float | None = None, min_samples: int = DEFAULT_MIN_SAMPLES,
+                   max_condition: float = DEFAULT_MAX_CONDITION,
+                   min_independence: float = DEFAULT_MIN_INDEPENDENCE) -> RotorFit:
+    """The rotor's inertia and viscous friction seen at one joint, from a record of any motion.
+
+    In torque mode the drive delivers the commanded torque r Kt i = u, and the plant reports
+    the torque that reaches the link, effort = u - r^2 Jm q'' - r^2 fm q' (core/plant.py). The
+    effort at sample k is that of the period that ended there, under the command of sample
+    k - 1, so  u_(k-1) - effort_k = Jr q''_k + rd q'_k , fitted by least squares on the
+    filtered derivatives (the difference is a left-limit value, as the effort: shifted by half
+    a sample, "Sample timing" above). A saturated drive does not deliver u: leave such
+    samples out. Raises IdentificationError (non-excited, non-physical: Jr <= 0 or rd < 0).
+    """
+    if joint not in JOINTS:
+        raise IdentificationError(f"joint = {joint!r}: must be one of {JOINTS}")
+    q = _as_series(f"q_rad_joint ({joint})", q_rad_joint, None, None)
+    e = _as_series(f"effort_Nm_joint ({joint})", effort_Nm_joint, q.size, None)
+    u = _as_series(f"command_Nm_joint ({joint})", command_Nm_joint, q.size, None)
+    t = _as_series("t_s", t_s, q.size, None)
+    if t.size < 2:
+        raise IdentificationError(f"t_s has {t.size} samples: too few samples")
+    d = u[:-1] - e[1:]  # the command before each sample minus the sample's effort
+    what = f"rotor ({joint})"
+    segs, skipped, filled = _filtered_segments(
+        t[1:], q[1:], (d,), (), (ZOH_EFFORT_SHIFT_SAMPLES,), what, GAP_GUARD_CUTOFF_PERIODS,
+        cutoff_hz=cutoff_hz, filter_order=filter_order, trim_s=trim_s, min_samples=min_samples)
+    y = np.concatenate([np.column_stack([f.ddq_rad_s2[:, 0], f.dq_rad_s[:, 0]])[rows]
+                        for f, rows in segs])
+    tau = np.concatenate([f.inputs[0][:, 0][rows] for f, rows in segs])
+    if tau.size < min_samples:
+        raise IdentificationError(f"{what}: too few samples away from gaps in the record: "
+                                  f"{tau.size} rows, need >= {min_samples}")
+    fit = _least_squares(y, tau, tuple(f"{joint}.{n}" for n in ROTOR_NAMES), 0.0,
+                         max_condition, min_independence, what)
+    jr, rd = (float(x) for x in fit.theta)
+    if not jr > 0.0:
+        raise IdentificationError(f"{what}: identified rotor inertia {jr:.4g} kg m^2 is not > 0: "
+                                  "non-physical (is the effort the link torque, and the drive "
+                                  "in torque mode, unsaturated?)")
+    if rd < 0.0:
+        raise IdentificationError(f"{what}: identified rotor damping {rd:.4g} N m s is negative: "
+                                  "non-physical")
+    return RotorFit(joint, jr, rd, fit.std, float(np.sqrt(np.mean(fit.residual ** 2))),
+                    fit.cond, int(sum(f.t_s.size for f, _ in segs)), skipped, filled)
+
+
+def siso_from_physics(phi: np.ndarray, rotors: tuple[RotorFit, RotorFit],
+                      phi_std: np.ndarray | None = None) -> tuple[JointModel, JointModel]:
+    """The stage-2 models from stage 1 and the rotors, in closed form: each joint with the
+    other held as stage 2 holds it (excitation.single_joint_trajectory: the knee straight,
+    the thigh vertical), a q'' + b q' + c sin q = u with
+
+        hip:  a = phi1 + 2 phi2 + Jr_hip,  b = phi6 + rd_hip,  c = phi4 + phi5
+        knee: a = phi3 + Jr_knee,          b = phi7 + rd_knee, c = phi5
+
+    std: the parts' standard deviations added in quadrature (their covariances ignored)."""
+    p = np.asarray(phi, dtype=float)
+    s = np.zeros(9) if phi_std is None else np.asarray(phi_std, dtype=float)
+    h, k = rotors
+    abc = ((p[0] + 2.0 * p[1] + h.inertia_kgm2, p[5] + h.damping_Nms, p[3] + p[4]),
+           (p[2] + k.inertia_kgm2, p[6] + k.damping_Nms, p[4]))
+    std = (np.sqrt([s[0] ** 2 + 4.0 * s[1] ** 2 + h.std[0] ** 2, s[5] ** 2 + h.std[1] ** 2,
+                    s[3] ** 2 + s[4] ** 2]),
+           np.sqrt([s[2] ** 2 + k.std[0] ** 2, s[6] ** 2 + k.std[1] ** 2, s[4] ** 2]))
+    out = []
+    for j, (r, (a, b, c), sd) in enumerate(zip(rotors, abc, std)):
+        out.append(JointModel(JOINTS[j], float(a), float(b), float(c), sd, r.residual_rms_Nm,
+                              r.condition_number, r.n_samples, r.skipped, r.filled_samples))
+    return out[0], out[1]
+
+
+def identify_from_walking(t_s: np.ndarray, q_rad: np.ndarray, effort_Nm: np.ndarray,
+                          command_Nm: np.ndarray, **kwargs: float
+                          ) -> tuple[Stage1Result, tuple[JointModel, JointModel],
+                                     tuple[RotorFit, RotorFit]]:
+    """Both stages from closed-loop data (the controllers tracking the gait, no excitation
+    experiment; issue 11): stage 1 from the whole record as it is, the rotors from command -
+    effort (:func:`identify_rotor`), and the stage-2 models in closed form
+    (:func:`siso_from_physics`). Arrays as :func:`identify_from_arrays`; kwargs to every fit
+    (stage 1 also ``regularization``, ``effort_shift_samples``, ``reversal_guard_s``).
+
+    What the walking does not excite is refused by name (IdentificationError from the fit
+    concerned, as every stage's checks do: a column not excited or not independent, the
+    condition number); nothing is returned then.
+    """
+    t = _as_series("t_s", t_s, None, None)
+    q = _as_series("q_rad", q_rad, t.size, 2)
+    e = _as_series("effort_Nm", effort_Nm, t.size, 2)
+    u = _as_series("command_Nm", command_Nm, t.size, 2)
+    common = {k: v for k, v in kwargs.items()
+              if k in ("cutoff_hz", "filter_order", "trim_s", "min_samples", "max_condition",
+                       "min_independence")}
+    s1 = identify_stage1(t, q, e, **kwargs)
+    rotors = tuple(identify_rotor(t, q[:, j], e[:, j], u[:, j], name, **common)
+                   for j, name in enumerate(JOINTS))
+    # Which parameters the walking determines: the two halves of the record, fitted apart.
+    half = t.size // 2
+    try:
+        halves = [identify_stage1(t[sl], q[sl], e[sl], **kwargs).phi
+                  for sl in (slice(0, half), slice(half, None))]
+        r_halves = [[(r.inertia_kgm2, r.damping_Nms) for r in (
+            identify_rotor(t[sl], q[sl, j], e[sl, j], u[sl, j], name, **common)
+            for j, name in enumerate(JOINTS))] for sl in (slice(0, half), slice(half, None))]
+    except IdentificationError as exc:
+        raise IdentificationError(f"walking: each half of the record must identify on its "
+                                  f"own to show what the data determine; a half failed: "
+                                  f"{exc}") from None
+    spread = np.abs(halves[0] - halves[1]) / np.abs(s1.phi)
+    bad = [f"{n} ({100 * sp:.0f} %: {a:.4g} / {b:.4g})"
+           for n, sp, a, b in zip(PHI_NAMES, spread, halves[0], halves[1])
+           if not sp <= MAX_SPLIT_SPREAD]
+    for j, r in enumerate(rotors):
+        for i, (name, v) in enumerate(zip(ROTOR_NAMES, (r.inertia_kgm2, r.damping_Nms))):
+            a, b = r_halves[0][j][i], r_halves[1][j][i]
+            if not abs(a - b) <= MAX_SPLIT_SPREAD * abs(v):
+                bad.append(f"{r.joint}.{name} ({100 * abs(a - b) / abs(v):.0f} %: "
+                           f"{a:.4g} / {b:.4g})")
+    if bad:
+        raise IdentificationError(
+            f"walking: the data do not determine {', '.join(bad)}: the two halves of the "
+            f"record differ by more than {100 * MAX_SPLIT_SPREAD:g} % (the motion does not "
+            "excite them: walk longer, faster, or run the excitation experiment)")
+    s1 = replace(s1, split_spread=spread)
+    models = siso_from_physics(s1.phi, rotors, s1.phi_std)  # type: ignore[arg-type]
+    return s1, models, rotors  # type: ignore[return-value]

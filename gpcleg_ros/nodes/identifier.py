@@ -22,8 +22,19 @@ identifies both stages (core ``identification.identify_from_arrays``), writes th
 commanding (the plant's watchdog takes over in realtime) and, with ``shutdown_when_done``,
 ends the process.
 
+``mode: listen`` (issue 11). Closed-loop identification from walking: the node records
+``/joint_states`` and the controllers' two command topics while they track the gait, and
+publishes nothing. After ``duration_s`` it identifies stage 1 from the whole record, each
+joint's rotor from command minus effort, and the stage-2 models in closed form from both
+(core ``identification.identify_from_walking``); what the walking does not excite is refused
+by name. Stage 2 is then the physical model without Coulomb friction (the feedforward
+carries that): on the default leg it tracked as well as the experiment's (README).
+
 ``mode: bag``. Identify from ``bag_path``: ``/joint_states`` (angles, efforts) and the two
-command topics, resampled onto the state stamps (each command is held from its stamp).
+command topics, resampled onto the state stamps (a command counts from its stamp unless the
+bag received it after the next state: late, as the realtime plant treats it). ``bag_data``
+says what the bag holds: this node's experiment (``excitation``) or walking (``walking``,
+identified as in ``mode: listen``).
 
 Refusal. Too few samples, non-finite data, insufficient excitation or an ill-conditioned
 regressor raise ``IdentificationError`` in the core: the node then writes no file, pushes
@@ -49,7 +60,8 @@ from sensor_msgs.msg import JointState
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core import model_io
 from gpcleg_ros.core.excitation import DEFAULT_PLAN, paper_excitation, tracking_controllers
-from gpcleg_ros.core.identification import IdentificationError, identify_from_arrays
+from gpcleg_ros.core.identification import (IdentificationError, identify_from_arrays,
+                                              identify_from_walking)
 from gpcleg_ros.core.leg import JOINTS, PHI_NAMES
 from gpcleg_ros.nodes import common
 from gpcleg_ros.nodes.base import GpclegNode
@@ -79,6 +91,7 @@ class IdentifierNode(GpclegNode):
         self.error = ""
         self.stage1 = None
         self.models = None
+        self.rotors = None  # listen / walking bag: the rotor fits (core RotorFit per joint)
         self.output_path: Path | None = None
         self.pushed: dict[str, bool] = {}
         #: Segments of a real-time record skipped, each with its reason; filled samples per stage.
@@ -100,8 +113,12 @@ class IdentifierNode(GpclegNode):
             span_s = min(self.config.duration_s, DEFAULT_PLAN.duration_s)
             n = int(math.ceil(span_s * self.config.rate_hz)) + 1
             self._ref_grid = DEFAULT_PLAN.reference(np.arange(n) / self.config.rate_hz)[0]
-        self._pubs = [self.create_publisher(JointState, common.command_topic(j), common.COMMAND_QOS)
-                      for j in JOINTS]
+        # Listening, it is no writer of the command topics at all (the plant pins one writer
+        # per joint: docs/SAFETY.md).
+        self._pubs = ([self.create_publisher(JointState, common.command_topic(j),
+                                             common.COMMAND_QOS) for j in JOINTS]
+                      if self.config.mode == "experiment" else [])
+        self._heard: list[dict[int, float]] = [{}, {}]  # listen: command by state stamp, joint
         self._diag_pub = self.create_publisher(DiagnosticArray, common.DIAGNOSTICS_TOPIC,
                                                common.DIAGNOSTICS_QOS)
         # Every callback through the guard (nodes/guard.py): reported, never the process's end.
@@ -110,10 +127,15 @@ class IdentifierNode(GpclegNode):
         self._diag_timer = common.steady_timer(self, self.config.diagnostics_period_s,
                                                wrap("diagnostics timer", self.publish_diagnostics))
         self._tracking = None
-        if self.config.mode == "experiment":
+        if self.config.mode in ("experiment", "listen"):
             self._state_sub = self.create_subscription(JointState, common.JOINT_STATES_TOPIC,
                                                        wrap("/joint_states", self._on_state),
                                                        common.STATE_SUB_QOS, raw=True)
+            if self.config.mode == "listen":
+                self._cmd_subs = [self.create_subscription(
+                    JointState, common.command_topic(j),
+                    wrap(common.command_topic(j), lambda m, j=i: self._on_heard(j, m)),
+                    common.COMMAND_QOS, raw=True) for i, j in enumerate(JOINTS)]
         else:
             # Identify once the executor spins, so errors reach /diagnostics and the future.
             self._bag_timer = common.steady_timer(self, 0.01, wrap("bag", self._identify_bag))
@@ -165,18 +187,58 @@ class IdentifierNode(GpclegNode):
             self._finished = True
             self._identify_records()
             return
+        if self.config.mode == "listen":
+            self._records.append((s.stamp_ns, s.position.copy(), s.effort.copy(), None))
+            return
         u = self._excitation(t, s.position)
         for j, pub in enumerate(self._pubs):
             pub.publish(self._writers[j].fill(s.stamp_ns, float(u[j])))
         self._records.append((s.stamp_ns, s.position.copy(), s.effort.copy(), u.copy()))
 
+    # ---- listen -------------------------------------------------------------------------
+    def _on_heard(self, j: int, msg: bytes) -> None:
+        """A controller's command for joint j: kept by the stamp of the state it answers."""
+        if self._finished:
+            return
+        try:
+            cmd = cv.read_command_raw(msg, JOINTS[j])
+        except cv.MessageError as exc:
+            self.bad_states += 1
+            self.error = f"command refused: {exc}"
+            return
+        self._heard[j].setdefault(cmd.stamp_ns, cmd.value)
+
     def _identify_records(self) -> None:
         t_ns = np.array([r[0] for r in self._records], dtype=np.int64)
         q = np.array([r[1] for r in self._records])
         eff = np.array([r[2] for r in self._records])
+        if self.config.mode == "listen":
+            u = np.array([[self._heard[j].get(int(t), np.nan) for j in range(2)]
+                          for t in t_ns]).reshape(-1, 2)
+            self._identify_walking(t_ns, q, eff, u, "from the plant, listening")
+            return
         u = np.array([r[3] for r in self._records])
         self.record = (t_ns, q, eff, u)
         self._identify((t_ns - t_ns[0]) * 1e-9, q, eff, u, f"{len(t_ns)} samples from the plant")
+
+    def _identify_walking(self, t_ns: np.ndarray, q: np.ndarray, eff: np.ndarray,
+                          u: np.ndarray, where: str) -> None:
+        """Walking data: a state no command answers (not heard, or not sent) had the last
+        command held over its period (the plant holds it); the record starts at the first
+        state both joints' commands answer."""
+        heard = np.all(np.isfinite(u), axis=1)
+        if not heard.any():
+            self._refuse(f"identification refused ({where}): no state is answered by a "
+                         "command of both joints (are the controllers running?)")
+            return
+        first = int(np.argmax(heard))
+        t_ns, q, eff, u = t_ns[first:], q[first:], eff[first:], u[first:].copy()
+        for j in range(2):
+            last = np.maximum.accumulate(np.where(np.isfinite(u[:, j]), np.arange(len(u)), 0))
+            u[:, j] = u[last, j]
+        self.record = (t_ns, q, eff, u)
+        self._identify((t_ns - t_ns[0]) * 1e-9, q, eff, u,
+                       f"{len(t_ns)} samples {where}", walking=True)
 
     # ---- bag ------------------------------------------------------------------------------
     def _identify_bag(self) -> None:
@@ -200,19 +262,26 @@ class IdentifierNode(GpclegNode):
         # experiment mode), not the bag's first state: a plant recorded while it waited for
         # the identifier would shift every segment of the plan (measured: -22 % on the hip's
         # stage-2 damping with 1.5 s of waiting in the bag).
+        if self.config.bag_data == "walking":
+            self._identify_walking(js.t_ns, js.position, js.effort, u,
+                                   f"from {self.config.bag_path}")
+            return
         t_ns = js.t_ns[ok]
         self._identify((t_ns - t_ns[0]) * 1e-9, js.position[ok], js.effort[ok], u[ok],
                        f"{int(ok.sum())} samples from {self.config.bag_path}")
 
     # ---- both ---------------------------------------------------------------------------
     def _identify(self, t_s: np.ndarray, q: np.ndarray, effort: np.ndarray, u: np.ndarray,
-                  source: str) -> None:
+                  source: str, walking: bool = False) -> None:
         kwargs: dict[str, float] = {"regularization": self.config.regularization}
         if self.config.cutoff_hz > 0:
             kwargs["cutoff_hz"] = self.config.cutoff_hz
         plan = DEFAULT_PLAN if self.config.excitation == "fourier" else None
         try:
-            s1, models = identify_from_arrays(t_s, q, effort, u, plan=plan, **kwargs)
+            if walking:
+                s1, models, self.rotors = identify_from_walking(t_s, q, effort, u, **kwargs)
+            else:
+                s1, models = identify_from_arrays(t_s, q, effort, u, plan=plan, **kwargs)
             siso = {m.joint: m.siso_model().validate(f"{m.joint} stage-2 model") for m in models}
         except (IdentificationError, ValueError) as exc:
             self._refuse(f"identification refused ({source}): {exc}")
@@ -229,7 +298,11 @@ class IdentifierNode(GpclegNode):
                     + ", ".join(f"{k} {v}" for k, v in self.filled.items()) + ")"
                     + "".join(f"; {x}" for x in self.skipped))
             self.get_logger().warning(gaps)
-        header = (f"gpcleg_ros identifier: {source}; excitation {self.config.excitation}\n"
+        how = (f"excitation {self.config.excitation}" if not walking else
+               "walking (closed loop): stage 2 in closed form from stage 1 and the rotors, "
+               + ", ".join(f"{r.joint} rotor {r.inertia_kgm2:.5g} kg m^2, {r.damping_Nms:.4g} "
+                           f"N m s" for r in self.rotors))
+        header = (f"gpcleg_ros identifier: {source}; {how}\n"
                   + (f"{gaps}\n" if gaps else "") +
                   f"stage 1 cond(Y^T Y) = {s1.condition_number:.4g}, residual RMS "
                   f"{np.round(s1.residual_rms_Nm, 4).tolist()} N m\n"
@@ -306,6 +379,13 @@ class IdentifierNode(GpclegNode):
             values.update({f"filled samples, {k}": v for k, v in self.filled.items()})
             values.update({f"skipped segment {i + 1}": x for i, x in enumerate(self.skipped)})
             values.update({n: f"{v:.6g}" for n, v in zip(PHI_NAMES, s1.phi)})
+            values.update({f"{n} std": f"{v:.2g}" for n, v in zip(PHI_NAMES, s1.phi_std)})
+            if s1.split_spread is not None:  # walking: how far the record's halves disagree
+                values.update({f"{n} split spread": f"{100 * v:.2g} %"
+                               for n, v in zip(PHI_NAMES, s1.split_spread)})
+            for r in self.rotors or ():
+                values[f"{r.joint} rotor inertia (kg m^2)"] = f"{r.inertia_kgm2:.5g}"
+                values[f"{r.joint} rotor damping (N m s)"] = f"{r.damping_Nms:.4g}"
             values.update({f"pushed {k}": v for k, v in self.pushed.items()})
         else:
             level, message = cv.OK, "collecting" if self._records else "waiting for /joint_states"

@@ -17,6 +17,7 @@ class IdentifierConfig:
     """Validated parameters of the identifier node."""
 
     mode: str
+    bag_data: str
     rate_hz: float
     excitation: str
     duration_s: float
@@ -35,7 +36,12 @@ def identifier_specs() -> list[Spec]:
     """The identifier's parameters with their defaults."""
     return [
         Spec("mode", "experiment", "experiment: drive the excitation on the running plant; "
-             "bag: identify from bag_path", choice(["experiment", "bag"]), read_only=True),
+             "listen: record the controllers walking the gait (no excitation, publishes no "
+             "command); bag: identify from bag_path", choice(["experiment", "listen", "bag"]),
+             read_only=True),
+        Spec("bag_data", "excitation", "what the bag of mode bag holds: excitation (this "
+             "node's experiment) or walking (the controllers tracking the gait)",
+             choice(["excitation", "walking"]), read_only=True),
         Spec("rate_hz", 100.0, "control rate of the plant (the PD tracking loops run at it)",
              floating(gt=0.0, le=100000.0), unit="Hz", read_only=True),
         Spec("excitation", "fourier", "fourier: the Fourier trajectory tracked by PD; paper: "

@@ -341,3 +341,49 @@ def test_uniform_grid_keeps_measured_samples_and_fills_gaps_as_documented() -> N
     one = to_uniform_grid(t, (x,), ())
     assert len(one) == 1 and one[0].smooth[0] is not None and one[0].measured.all()
     np.testing.assert_array_equal(one[0].smooth[0], x)
+
+
+def test_walking_identifies_both_stages_and_refuses_what_it_does_not_excite() -> None:
+    """Issue 11, closed loop: the GPC+I tracking the gait at 100 Hz (sensor noise on) gives
+    every phi within 5 % of the leg's, the rotors within 5 % (inertia) and 10 % (damping) of
+    the motors' reflected values, and the stage-2 models in closed form. A record where the
+    knee does not move (the hip-alone part of the excitation) is refused, naming what it
+    cannot determine."""
+    from dataclasses import replace as dc_replace
+
+    from gpcleg_ros.core.actuator import DEFAULT_MOTORS
+    from gpcleg_ros.core.closed_loop import simulate
+    from gpcleg_ros.core.gait import GaitReference
+    from gpcleg_ros.core.gpc import PAPER_GPC, GpcIController
+    from gpcleg_ros.core.identification import identify_from_walking
+
+    ctls = [GpcIController(PAPER_GPC[j][0], dc_replace(PAPER_GPC[j][1], u_min=-80.0,
+                                                        u_max=80.0)) for j in ("hip", "knee")]
+    gait = GaitReference()
+    res = simulate(ctls, LegPlant(dt_s=DT, sensors=SensorParams(),
+                                  q0_rad=gait.sample(np.array([0.0]))[0][0]), gait, 12.0)
+    # As the identifier records it: state k (angles, effort) and the command answering it.
+    # The loop's effort row k is the one after step k, i.e. of state k + 1.
+    k0 = round(1.09 / DT)
+    t, q = res.t_s[1:][k0:], res.q_meas_rad[1:][k0:]
+    e, u = res.effort_Nm[:-1][k0:], res.command[1:][k0:]
+    s1, models, rotors = identify_from_walking(t, q, e, u)
+    np.testing.assert_allclose(s1.phi, PHI, rtol=0.05)
+    assert s1.split_spread is not None and np.all(s1.split_spread < 0.05)
+    for r, m in zip(rotors, DEFAULT_MOTORS):
+        assert r.inertia_kgm2 == pytest.approx(m.reflected_inertia_kgm2, rel=0.05)
+        assert r.damping_Nms == pytest.approx(m.reflected_damping_Nms, rel=0.1)
+    p = s1.phi
+    hip, knee = models
+    assert (hip.inertia_kgm2, hip.damping_Nms, hip.stiffness_Nm) == pytest.approx(
+        (p[0] + 2 * p[1] + rotors[0].inertia_kgm2, p[5] + rotors[0].damping_Nms, p[3] + p[4]))
+    assert (knee.inertia_kgm2, knee.damping_Nms, knee.stiffness_Nm) == pytest.approx(
+        (p[2] + rotors[1].inertia_kgm2, p[6] + rotors[1].damping_Nms, p[4]))
+    # the knee held still: its parameters are not determined, and the error says which
+    rec = run_excitation(LegPlant(sensors=SensorParams(), dt_s=DT, seed=11))
+    a, b = DEFAULT_PLAN.window("hip", True)
+    m = (rec.t_s >= a) & (rec.t_s < b)
+    with pytest.raises(IdentificationError, match=r"walking: the data do not determine "
+                       r"phi2_coupling_kgm2 \(\d+ %.*phi7_viscous_knee_Nms"):
+        identify_from_walking(rec.t_s[m] - a, rec.q_meas_rad[m], rec.effort_meas_Nm[m],
+                              rec.command_Nm[m])

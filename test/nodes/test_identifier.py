@@ -168,3 +168,38 @@ def test_a_realtime_bag_with_lost_samples_identifies_within_5_percent(graph, P, 
             if "identifier_rt" in s.name and s.level == DiagnosticStatus.WARN]
     assert warn and "segment(s) of the record skipped" in warn[-1].message
     assert any(kv.key == "skipped segment 1" and "20.300" in kv.value for kv in warn[-1].values)
+
+
+def test_listening_to_the_controllers_walk_identifies_both_stages(graph, P, SIM,
+                                                                   tmp_path) -> None:
+    """Issue 11, closed-loop identification: the identifier listens while the GPC+I tracks the
+    gait (lockstep, 100 Hz, 12 s), writes no command (it is no writer of the command topics),
+    and identifies stage 1 within 5 % of the leg, each joint's rotor within 5 % of the
+    motors' datasheet values reflected through the gear, and the stage-2 models that follow."""
+    from gpcleg_ros.core.actuator import DEFAULT_MOTORS
+    from gpcleg_ros.nodes.gait_reference import GaitReferenceNode
+
+    plant = graph.add(LegPlantNode(context=graph.ctx, parameter_overrides=P(
+        timing_mode="lockstep", max_duration_s=13.0)))
+    graph.add(GaitReferenceNode(context=graph.ctx, parameter_overrides=SIM()))
+    for j in JOINTS:
+        graph.add(GpcControllerNode(f"gpc_{j}", joint=j, context=graph.ctx,
+                                    parameter_overrides=SIM()))
+    ident = graph.add(IdentifierNode(context=graph.ctx, parameter_overrides=SIM(
+        mode="listen", duration_s=12.0, output=str(tmp_path / "walk.yaml"),
+        shutdown_when_done=False)))
+    assert ident.get_publishers_info_by_topic("/hip/command") and all(
+        i.node_name != "identifier" for i in ident.get_publishers_info_by_topic("/hip/command"))
+    assert graph.spin_future(ident.done, timeout_s=120.0), "listening did not finish"
+    assert ident.done.result() is True, ident.error
+    models, phi = read_model_file(tmp_path / "walk.yaml")
+    np.testing.assert_allclose(phi, LegParams().phi(), rtol=0.05)
+    for r, m in zip(ident.rotors, DEFAULT_MOTORS):
+        assert r.inertia_kgm2 == pytest.approx(m.reflected_inertia_kgm2, rel=0.05)
+        assert r.damping_Nms == pytest.approx(m.reflected_damping_Nms, rel=0.1)
+    p = phi
+    assert models["hip"].inertia_kgm2 == pytest.approx(
+        p[0] + 2 * p[1] + ident.rotors[0].inertia_kgm2, rel=1e-9)
+    assert models["knee"].stiffness_Nm == pytest.approx(p[4], rel=1e-9)
+    assert "walking (closed loop)" in (tmp_path / "walk.yaml").read_text()
+    assert plant.running or plant.done.done()
