@@ -311,17 +311,20 @@ class CaseRun:
 
 def config_leg(config: Path) -> LegParams:
     """The LegParams a plant started with ``config`` runs: the defaults with the ``leg.*``
-    keys of its ``/**`` and ``leg_plant`` sections (in that order, as rcl applies them)."""
+    keys of its ``/**`` and ``leg_plant`` sections (in that order, as rcl applies them), and
+    its ``payload_kg`` / ``payload_distance_m``."""
     from gpcleg_ros.core.leg import LegParams
 
     doc = yaml.safe_load(config.read_text()) or {}
     given: dict[str, float] = {}
+    payload = {"payload_kg": 0.0, "payload_distance_m": 0.4}  # leg_plant's defaults
     for section in ("/**", "leg_plant", "/leg_plant"):
         body = doc.get(section)
         params = body.get("ros__parameters") if isinstance(body, dict) else None
         if isinstance(params, dict):
             given.update({k[4:]: float(v) for k, v in params.items() if k.startswith("leg.")})
-    return LegParams(**given)
+            payload.update({k: float(v) for k, v in params.items() if k in payload})
+    return LegParams(**given).with_payload(payload["payload_kg"], payload["payload_distance_m"])
 
 
 def run_case(config: Path, out: Path, strides: float, model_file: Path | None = None,

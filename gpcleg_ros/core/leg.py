@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -97,6 +97,28 @@ class LegParams:
                 raise LegParamsError(f"LegParams.{f.name} = {v!r}: must be > 0")
             if v < 0.0:
                 raise LegParamsError(f"LegParams.{f.name} = {v!r}: must be >= 0")
+
+    def with_payload(self, mass_kg: float, distance_m: float) -> LegParams:
+        """This leg with a point mass fixed to the shank (a heavy shoe, another socket, a
+        load), ``distance_m`` from the knee along the shank axis (the line of lc2): the shank's
+        mass, centre of mass and inertia about it combined by the parallel-axis theorem,
+
+            m2' = m2 + mp,  lc2' = (m2 lc2 + mp d) / m2',
+            I2' = I2 + m2 (lc2 - lc2')^2 + mp (d - lc2')^2.
+
+        ``mass_kg`` 0 gives this leg unchanged. LegParamsError for a negative or non-finite
+        mass or distance."""
+        for name, v in (("mass_kg", mass_kg), ("distance_m", distance_m)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) \
+                    or v < 0.0:
+                raise LegParamsError(f"payload {name} = {v!r}: must be a finite number >= 0")
+        if mass_kg == 0.0:
+            return self
+        m2 = self.m2_kg + mass_kg
+        lc2 = (self.m2_kg * self.lc2_m + mass_kg * distance_m) / m2
+        i2 = (self.I2_kgm2 + self.m2_kg * (self.lc2_m - lc2) ** 2
+              + mass_kg * (distance_m - lc2) ** 2)
+        return replace(self, m2_kg=m2, lc2_m=lc2, I2_kgm2=i2)
 
     def phi(self) -> np.ndarray:
         """The nine lumped parameters of Eq. (7), shape (9,), units as in :data:`PHI_NAMES`."""

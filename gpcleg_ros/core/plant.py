@@ -216,9 +216,17 @@ class LegPlant:
 
         phi = leg.phi()
         self.phi = phi
-        m0, m1 = self.motors
         self._lo = (float(lim[0, 0]), float(lim[1, 0]))
         self._hi = (float(lim[0, 1]), float(lim[1, 1]))
+        self._set_constants(phi)
+        self._torque_mode = self.mode is DriveMode.TORQUE
+
+        self._sensors = Sensors(sensors, dt_s=self.dt_s, seed=seed)
+        self.reset(q0_rad, dq0_rad_s, 0.0)
+
+    def _set_constants(self, phi: np.ndarray) -> None:
+        """The kernels' constants from the leg's phi and the motors."""
+        m0, m1 = self.motors
         # r^2 Jm, r^2 fm (rotor inertia and friction seen through the gear), r Kt, Kb r
         self._par = kern.constants(
             tuple(float(x) for x in phi),
@@ -229,10 +237,17 @@ class LegPlant:
             (m0.resistance_ohm, m1.resistance_ohm), (m0.current_limit_A, m1.current_limit_A),
             (m0.voltage_limit_V, m1.voltage_limit_V), self._lo, self._hi,
             self.stick_velocity_rad_s)
-        self._torque_mode = self.mode is DriveMode.TORQUE
 
-        self._sensors = Sensors(sensors, dt_s=self.dt_s, seed=seed)
-        self.reset(q0_rad, dq0_rad_s, 0.0)
+    def set_leg(self, leg: LegParams) -> None:
+        """Another leg from the next period on (a payload put on, another patient): the state
+        (angles, velocities, time, sensors) carries over, the dynamics change. The current
+        sample keeps the old leg's values; the next :meth:`step` integrates the new one."""
+        if not isinstance(leg, LegParams):
+            raise PlantError(f"leg = {leg!r}: must be a LegParams")
+        phi = leg.phi()
+        self._set_constants(phi)
+        self.leg = leg
+        self.phi = phi
 
     # ------------------------------------------------------------------ public API
     @property

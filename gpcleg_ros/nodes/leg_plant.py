@@ -226,6 +226,7 @@ class LegPlantNode(GpclegNode):
         self.overruns = 0
         self.rebases = 0
         self.clock_reanchors = 0          # realtime: stamps re-anchored to the system clock
+        self.leg_changes = 0              # run-time changes of leg.* / payload_*
         self._clock_check_in = 0          # ticks until the next check
         self._t0_wall = 0.0
         # Largest catch-up after lost ticks (0.5 s worth of periods, at least 10).
@@ -311,6 +312,18 @@ class LegPlantNode(GpclegNode):
 
     def _apply_runtime(self, values: dict[str, Any], changed: frozenset[str]) -> None:
         limits = command_limits(values, self.motors)
+        if any(n.startswith(("leg.", "payload_")) for n in changed):
+            # A changed leg (another patient, a payload put on): built and validated first,
+            # then in force from the next period on; the state carries over.
+            leg = _build_physics(values)[0]
+            old = self.plant.leg
+            self.plant.set_leg(leg)
+            self.leg_changes += 1
+            diff = ", ".join(f"{f.name} {getattr(old, f.name):.4g} -> {getattr(leg, f.name):.4g}"
+                             for f in dataclasses.fields(leg)
+                             if getattr(old, f.name) != getattr(leg, f.name))
+            self.get_logger().info(f"leg changed at t = {self.stamp_ns * 1e-9:.3f} s "
+                                   f"({', '.join(sorted(changed))}): {diff or 'the same leg'}")
         self._watchdog_periods = values["watchdog_periods"]
         self._recovery_periods = values["recovery_periods"]
         self._max_abs = limits
@@ -855,6 +868,8 @@ class LegPlantNode(GpclegNode):
             "miss_ratio": self.step_misses / self.k if self.k else 0.0,
             "overruns": self.overruns, "rebases": self.rebases, "resends": self.resends,
             "clock_reanchors": self.clock_reanchors,
+            "leg_changes": self.leg_changes,
+            "shank_mass_kg": self.plant.leg.m2_kg,
             "waiting": waiting,
             "report_cost_ms": self._report.last_s * 1e3,
             "max_report_stage_ms": self._report.max_stage_s * 1e3,

@@ -153,8 +153,17 @@ def leg_plant_specs() -> list[Spec]:
     for name in _LEG_FIELDS:
         default = getattr(LegParams(), name)
         rule = floating(gt=0.0) if name in _LEG_POSITIVE else floating(ge=0.0)
+        # Run-time: another patient, from the next period on (the state carries over).
         specs.append(Spec(f"leg.{name}", default, f"leg parameter {name} (Table 1a)", rule,
-                          unit=_unit(name), read_only=True))
+                          unit=_unit(name)))
+    specs += [
+        Spec("payload_kg", 0.0, "point mass fixed to the shank (a heavy shoe, another socket, "
+             "a load), combined into the shank's mass, centre of mass and inertia "
+             "(core.leg.LegParams.with_payload); run-time: from the next period on",
+             floating(ge=0.0, le=50.0), unit="kg"),
+        Spec("payload_distance_m", 0.4, "where the payload sits: from the knee along the shank",
+             floating(ge=0.0, le=1.0), unit="m"),
+    ]
     for j, joint in enumerate(JOINTS):
         m = DEFAULT_MOTORS[j]
         for name, (unit, kind) in _MOTOR_FIELDS.items():
@@ -213,6 +222,12 @@ def _build_physics(values: dict[str, Any]) -> tuple[LegParams, tuple[MotorParams
     except ValueError as exc:
         raise ParameterError("leg.*", {n: values[f"leg.{n}"] for n in _LEG_FIELDS},
                              str(exc)) from None
+    try:
+        leg = leg.with_payload(values["payload_kg"], values["payload_distance_m"])
+    except ValueError as exc:
+        raise ParameterError("payload_kg/payload_distance_m", {
+            "payload_kg": values["payload_kg"],
+            "payload_distance_m": values["payload_distance_m"]}, str(exc)) from None
     motors = []
     for j, joint in enumerate(JOINTS):
         kw = {n: values[f"{joint}_motor.{n}"] for n in _MOTOR_FIELDS}

@@ -170,3 +170,25 @@ def test_inverse_dynamics_point_equals_vector_form() -> None:
         q, dq, ddq = rng.normal(size=(3, 2))
         got = inverse_dynamics_point(tuple(phi), *q, *dq, *ddq)
         np.testing.assert_allclose(got, inverse_dynamics(phi, q, dq, ddq), rtol=1e-12, atol=1e-12)
+
+
+def test_a_payload_combines_into_the_shank_by_the_parallel_axis_theorem() -> None:
+    """LegParams.with_payload: mass, centre of mass and inertia of shank + point mass; the
+    phi it gives equal the two bodies' contributions added (g m lc and m lc^2 + I about the
+    knee are additive); 0 kg is the same leg; a negative mass is refused by name."""
+    from gpcleg_ros.core.leg import LegParams, LegParamsError
+    leg = LegParams()
+    mp, d = 1.2, 0.35
+    heavy = leg.with_payload(mp, d)
+    assert heavy.m2_kg == pytest.approx(leg.m2_kg + mp)
+    assert heavy.m2_kg * heavy.lc2_m == pytest.approx(leg.m2_kg * leg.lc2_m + mp * d)
+    # about the knee: I2 + m2 lc2^2 is additive
+    assert heavy.I2_kgm2 + heavy.m2_kg * heavy.lc2_m ** 2 == pytest.approx(
+        leg.I2_kgm2 + leg.m2_kg * leg.lc2_m ** 2 + mp * d ** 2)
+    p, ph = leg.phi(), heavy.phi()
+    assert ph[4] == pytest.approx(p[4] + leg.g_mps2 * mp * d)              # g m2 lc2
+    assert ph[2] == pytest.approx(p[2] + mp * d ** 2)                      # m2 lc2^2 + I2
+    assert ph[1] == pytest.approx(p[1] + leg.l1_m * mp * d)                # l1 m2 lc2
+    assert leg.with_payload(0.0, 0.3) is leg
+    with pytest.raises(LegParamsError, match="payload mass_kg = -1"):
+        leg.with_payload(-1.0, 0.3)
