@@ -9,7 +9,7 @@
 4. the offline analysis of the bags (the same code as the ``analyze`` executable);
 5. a Markdown report with PNG figures and ``summary.json``.
 
-``ros2 run gpcleg_ros experiment [--output DIR] [--config paper_100hz|fast_1khz|FILE]
+``ros2 run gpcleg_ros experiment [--output DIR] [--config paper_100hz|tuned_100hz|fast_1khz|FILE]
 [--model FILE]``. ``--model`` skips step 1 and runs the controllers on a model file the
 identifier wrote (identification is deterministic in lockstep: a model identified once for
 the same plant parameters gives the same numbers, bit for bit, as identifying again; the
@@ -40,7 +40,7 @@ import yaml
 if TYPE_CHECKING:
     from gpcleg_ros.core.leg import LegParams
 
-CONFIGS = ("paper_100hz", "fast_1khz")
+CONFIGS = ("paper_100hz", "tuned_100hz", "fast_1khz")
 RUN_TOPICS = ["/joint_states", "/motor_states", "/gait_reference", "/hip/command", "/knee/command",
               "/diagnostics"]
 

@@ -9,7 +9,7 @@ import pytest
 
 from gpcleg_ros.core.closed_loop import Feedforward, LoopResult, simulate
 from gpcleg_ros.core.gait import DEFAULT_STRIDE_TIME_S, GaitReference
-from gpcleg_ros.core.gpc import FAST_GPC, PAPER_GPC, GpcIController
+from gpcleg_ros.core.gpc import FAST_GPC, PAPER_GPC, GpcIController, GpcParams
 from gpcleg_ros.core.leg import LegParams
 from gpcleg_ros.core.metrics import tracking_metrics
 from gpcleg_ros.core.pid import PAPER_PID, PidController
@@ -71,3 +71,50 @@ def test_fast_design_without_t_filter_amplifies_noise() -> None:
     _, with_t = _noise(lambda: [GpcIController(*FAST_GPC[j]) for j in JOINTS], 0.001)
     _, without_t = _noise(mk(()), 0.001)
     assert np.all(without_t > 2.0 * with_t), (without_t, with_t)
+
+
+def test_the_tuned_100hz_config_meets_issue_11s_100hz_target() -> None:
+    """config/tuned_100hz.yaml, as the experiment runs it (the identified model, its stage-1
+    feedforward, lambda rescaled to the identified inertia), tracks the gait within 0.5 deg
+    on both joints, and makes no more torque noise than the paper's design (config/paper_100hz)
+    in the same run: the command with sensor noise minus the same run without it, RMS."""
+    from pathlib import Path
+
+    import yaml
+
+    from gpcleg_ros.core.excitation import DEFAULT_PLAN, run_excitation
+    from gpcleg_ros.core.identification import identify_from_arrays
+
+    config = Path(__file__).resolve().parents[2] / "config"
+    rec = run_excitation(LegPlant(sensors=SensorParams(), dt_s=0.01, seed=11))
+    s1, models = identify_from_arrays(rec.t_s, rec.q_meas_rad, rec.effort_meas_Nm,
+                                      rec.command_Nm, plan=DEFAULT_PLAN)
+    gait = GaitReference()
+    q0 = gait.sample(np.array([0.0]))[0][0]
+    ff = Feedforward(s1.phi, (models[0].siso_model(), models[1].siso_model()))
+
+    def run(name: str, noise: bool) -> tuple[np.ndarray, np.ndarray]:
+        cfg = yaml.safe_load((config / name).read_text())
+        ctls = []
+        for j, joint in enumerate(("hip", "knee")):
+            p = cfg[f"gpc_{joint}"]["ros__parameters"]
+            m = models[j].siso_model()
+            lam = p["lambda"] * (p["model_inertia_kgm2"] / m.inertia_kgm2) ** 2
+            ctls.append(GpcIController(m, GpcParams(
+                sample_time_s=0.01, n1=p["n1"], n2=p["n2"], nu=p["nu"], lambda_=lam,
+                t_filter=tuple(p["t_filter"]), ki_Nm_per_rad_s=p["ki"], u_min=p["u_min_Nm"],
+                u_max=p["u_max_Nm"])))
+        res = simulate(ctls, LegPlant(dt_s=0.01, sensors=SensorParams(enabled=noise), q0_rad=q0),
+                       gait, 10.9, ff)
+        return res.q_meas_rad - res.q_ref_rad, res.command
+
+    k0 = 109  # after the first stride
+    e, u = run("tuned_100hz.yaml", True)
+    _, u_clean = run("tuned_100hz.yaml", False)
+    _, u_paper = run("paper_100hz.yaml", True)
+    _, u_paper_clean = run("paper_100hz.yaml", False)
+    rmse = np.degrees(np.sqrt(np.mean(e[k0:] ** 2, axis=0)))
+    noise = np.sqrt(np.mean((u - u_clean)[k0:] ** 2, axis=0))
+    noise_paper = np.sqrt(np.mean((u_paper - u_paper_clean)[k0:] ** 2, axis=0))
+    assert np.all(rmse <= 0.5), rmse                  # measured 0.15 / 0.24 deg
+    assert np.all(noise <= noise_paper), (noise, noise_paper)  # 1.54 / 0.31 vs 4.85 / 0.52 N m
