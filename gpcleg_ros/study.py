@@ -10,7 +10,7 @@ combination is a *case*, run with the experiment's own code path
     patients: [nominal, light, heavy]   # presets (PATIENT_PRESETS) or mappings:
                                     # {name: N, preset: P, scale: {m1_kg: 1.1}, leg: {fc2_Nm: 1.0}}
     stride_time_s: [1.09]           # s
-    configs: [paper_100hz]          # paper_100hz, fast_1khz or a parameters file
+    configs: [paper_100hz]          # paper_100hz, tuned_100hz, fast_1khz or a parameters file
     controllers: [gpc, pid]
     strides: 10                     # per run, > 1 (the metrics start after the first)
     bags: false                     # keep each case's MCAP bags (large)

@@ -118,7 +118,7 @@ def test_grid_expands_axes_and_writes_case_parameters(tmp_path: Path) -> None:
     ({"stride_time_s": "fast"}, "stride_time_s[0] = 'fast': must be a number of seconds in "
      "[0.5, 3] (human walking strides)"),
     ({"configs": ["paper_100hz", "fast_10khz"]}, "configs[1] = 'fast_10khz': neither one of "
-     "paper_100hz, fast_1khz nor a YAML file (looked for {dir}/fast_10khz and {cwd}/fast_10khz) "
+     "paper_100hz, tuned_100hz, fast_1khz nor a YAML file (looked for {dir}/fast_10khz and {cwd}/fast_10khz) "
      "(nearest: 'fast_1khz')"),
     ({"controllers": ["gpc", "lqr"]},
      "controllers[1] = 'lqr': unknown controller; must be one of gpc, pid"),
