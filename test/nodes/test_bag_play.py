@@ -177,8 +177,13 @@ def test_recorded_graph_has_its_qos_and_replays_the_latched_reference(graph, P, 
     assert channels == offered
     assert stored["rosbag2"]["ros_distro"] == meta["ros_distro"]
     js = bagio.read_joint_states(bag)
-    assert js.t_ns[0] == plant.start_ns  # the plant's very first state (t0) is in the bag
     sent = [bagio.stamp_to_ns(m.header.stamp) for m in published.data[common.JOINT_STATES_TOPIC]]
+    # The plant's very first state (t0) is in the bag. A rebase (the wall clock stalled for
+    # over 0.5 s: leg_plant's module docstring) moves start_ns on afterwards; without one t0
+    # is start_ns (seen on CI: 0.53 s of stall between the graph's start and its first tick).
+    assert js.t_ns[0] == sent[0]
+    if plant.rebases == 0:
+        assert js.t_ns[0] == plant.start_ns
     assert js.t_ns.tolist() == sent[:len(js.t_ns)]  # and every one after it, until the close
     with bagio.open_bag(bag) as b:
         last_ref = [data for _, _, _, data in b.raw_messages(["/gait_reference"])][-1]
