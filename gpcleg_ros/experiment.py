@@ -112,19 +112,15 @@ class Phase:
         not one ``spin_once`` per callback: measured at 1 kHz, the per-callback return to
         Python cost 20-30 us of a lockstep step's ~100 (bench/RESULTS.md, session 7)."""
         from rclpy.experimental import EventsExecutor
-        from rclpy.task import Future
 
-        from gpcleg_ros.nodes.common import ShutdownSignals
+        from gpcleg_ros.nodes.common import ShutdownSignals, Stopper
 
         signals = ShutdownSignals.current()
         self.executor = EventsExecutor(context=self.context)
         for n in self.nodes:
             self.executor.add_node(n)
-        wake = Future()
-
-        def finish(*_: object) -> None:
-            if not wake.done():
-                wake.set_result(None)
+        stopper = Stopper()
+        wake, finish = stopper.future, stopper.finish
         sources = [f for f in (future, signals.stop if signals is not None else None)
                    if f is not None]
         for f in sources:

@@ -516,8 +516,10 @@ class _Deferred:
         self._signals.interruptible = self._before
 
 
-class _Stopper:
-    """The stop future of one spin_until_shutdown call, completed by :meth:`finish`."""
+class Stopper:
+    """One future completed by :meth:`finish`, a done callback for several sources (a run's
+    end, the stop signal): what one ``spin_until_future_complete`` waits on
+    (spin_until_shutdown, experiment.Phase.spin)."""
 
     def __init__(self) -> None:
         self.future = Future()
@@ -547,7 +549,7 @@ def spin_until_shutdown(executor, future: Future | None = None,
     is fast: it runs in a thread, watched from here and shut down on the stop.
     """
     ctx = context or rclpy.get_default_context()
-    stopper = _Stopper()
+    stopper = Stopper()
     stop, finish = stopper.future, stopper.finish
     sources = [f for f in (future, signals.stop if signals is not None else None)
                if f is not None]
