@@ -11,6 +11,7 @@ EXECUTABLES = {
     "leg_plant": "gpcleg_ros.nodes.leg_plant:main",
     "gait_reference": "gpcleg_ros.nodes.gait_reference:main",
     "identifier": "gpcleg_ros.nodes.identifier:main",
+    "model_adapter": "gpcleg_ros.nodes.model_adapter:main",
     "gpc_controller": "gpcleg_ros.nodes.gpc_controller:main",
     "pid_controller": "gpcleg_ros.nodes.pid_controller:main",
     "bag_recorder": "gpcleg_ros.nodes.bag_recorder:main",

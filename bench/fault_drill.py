@@ -12,7 +12,8 @@ config's 1 s), ``--output FILE`` (the table as Markdown).
 
 What runs: four processes from the venv's console scripts, as ``ros2 run`` would start them,
 ``leg_plant``, ``gait_reference``, ``gpc_controller -r __node:=gpc_hip``, ``gpc_controller -r
-__node:=gpc_knee``, each ``--ros-args --params-file config/paper_100hz.yaml``, on a private
+__node:=gpc_knee``, each ``--ros-args --params-file config/paper_100hz.yaml`` (the controllers
+also ``-p <node>:adaptation.enabled:=true``), on a private
 ROS domain with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST. This script's process is the
 attacker: one rclpy node (gpcleg_ros.testing.attacks.Attacker) that attacks and watches
 (/diagnostics, /joint_states, /motor_states, /gait_reference, the command topics). It waits
@@ -47,7 +48,8 @@ Targets (exit code 0 only when every row holds; 1 otherwise):
   drops with misses on a loaded machine); 10, every node exits
   non-zero naming its typo'd parameter; 11, the command step at the swap <= 2 x the p99 of the
   sample-to-sample command change of the run; 12, no 3 consecutive of the first 10 hip
-  commands after the restart at the saturation limit (|u| >= 0.999 u_max).
+  commands after the restart at the saturation limit (|u| >= 0.999 u_max); 13 (the
+  controllers run with ``adaptation.enabled``, no model_adapter), no model swapped in.
 
 Before each attack the drill waits (up to 10 s) until the last 2 s tracked normally
 (QUIET_RMS_DEG), so a disturbance left by the previous attack, or by a stall of the shared
@@ -90,6 +92,10 @@ def node_argv(name: str, params_file: Path, diag_period: float) -> list[str]:
             "--params-file", str(params_file)]
     if diag_period > 0:
         argv += ["-p", f"diagnostics_period_s:={diag_period}"]
+    if name.startswith("gpc_"):
+        # Adaptation on (no model_adapter runs): attack 13 must meet a controller that
+        # would take a model update, not one that ignores them.
+        argv += ["-p", f"{name}:adaptation.enabled:=true"]
     return argv
 
 
@@ -342,6 +348,20 @@ class Drill:
         self.judge(row, t0, t1, "command:hip")
         return row
 
+    def model_updates(self) -> Row:
+        row = Row("13", "model updates (x10 knee inertia) from a foreign writer on "
+                        "/knee/model_update, adaptation on")
+        t0, t1 = self.run_timed(lambda: self.attacker.start_model_updates("knee", 10.0))
+        swaps = self.obs.counter_delta("gpc_knee: gpc knee", "model_swaps", t0, t1 + 1.5)
+        refused = self.obs.counter_delta("gpc_knee: gpc knee", "foreign_model_updates_refused",
+                                         t0, t1 + 1.5)
+        row.response = (f"{self.attacker.sent} updates at 10 Hz; refused as foreign "
+                        f"{refused:g}, swaps {swaps:g}")
+        if not swaps == 0:
+            row.failures.append("a model from a foreign writer was swapped in")
+        self.judge(row, t0, t1, "model_update:knee")
+        return row
+
     def spoofed(self) -> Row:
         row = Row("6", "states spoofed one period ahead (hip +0.2 rad)")
         t0, t1 = self.run_timed(lambda: self.attacker.start_spoofed_states(1, (0.2, 0.0)))
@@ -509,6 +529,7 @@ class Drill:
             ("10", self.typos),
             ("11", self.retune),
             ("12", self.restart_plant),
+            ("13", self.model_updates),
         ]
 
     def run(self) -> list[Row]:

@@ -110,6 +110,8 @@ STANDARD_TOPIC_TYPES: dict[str, str] = {
     "/knee/command": "sensor_msgs/msg/JointState",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     "/clock": "rosgraph_msgs/msg/Clock",
+    "/hip/model_update": "std_msgs/msg/Float64MultiArray",
+    "/knee/model_update": "std_msgs/msg/Float64MultiArray",
 }
 
 STORAGES: dict[str, StoragePlugin] = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -633,6 +635,44 @@ def read_diagnostics(bag: Bag | str | Path, topic: str = "/diagnostics",
                 out.append(DiagnosticRecord(t, st.name, level, st.message, st.hardware_id,
                                             {kv.key: kv.value for kv in st.values}))
         return out
+
+
+@dataclass(frozen=True)
+class ModelUpdates:
+    """``/<joint>/model_update`` of a bag: t_ns (n,) receive times; values (n, f), the fields
+    of core.adaptation_schema.MODEL_UPDATE_FIELDS in that order (a message of another schema is left
+    out and counted in ``skipped``)."""
+
+    t_ns: np.ndarray
+    values: np.ndarray
+    skipped: int
+
+    def column(self, name: str) -> np.ndarray:
+        """One field's column (core.adaptation_schema.MODEL_UPDATE_FIELDS), (n,)."""
+        from gpcleg_ros.core.adaptation_schema import MODEL_UPDATE_FIELDS
+
+        return self.values[:, MODEL_UPDATE_FIELDS.index(name)]
+
+
+def read_model_updates(bag: Bag | str | Path, joint: str) -> ModelUpdates:
+    """The adaptation's model updates for ``joint`` (empty if the bag has none)."""
+    from gpcleg_ros.core.adaptation_schema import MODEL_UPDATE_FIELDS, model_update_label
+
+    topic = f"/{joint}/model_update"
+    label = model_update_label(joint)
+    t, rows, skipped = [], [], 0
+    with _with_bag(bag) as b:
+        if topic in b.topics:
+            for t_ns, msg in b.messages(topic):
+                dims = list(msg.layout.dim)
+                data = np.asarray(msg.data, dtype=float)
+                if len(dims) != 1 or dims[0].label != label or data.size != len(MODEL_UPDATE_FIELDS):
+                    skipped += 1
+                    continue
+                t.append(t_ns)
+                rows.append(data)
+    return ModelUpdates(np.asarray(t, dtype=np.int64),
+                        np.array(rows).reshape(-1, len(MODEL_UPDATE_FIELDS)), skipped)
 
 
 def bag_topics(path: str | Path) -> dict[str, TopicSummary]:

@@ -36,7 +36,7 @@ import math
 import struct
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -44,7 +44,16 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+# The model update's schema lives with the rest of the adaptation, in the ROS-free core (the
+# offline bag tools read it without rclpy); the core's GPC loads numba, so the rest of
+# core.adaptation is imported where it is used.
+from gpcleg_ros.core.adaptation_schema import MODEL_UPDATE_FIELDS, model_update_label
+
+if TYPE_CHECKING:
+    from gpcleg_ros.core.adaptation import ModelUpdate
 
 NS_PER_S = 1_000_000_000
 _MAX_UINT32 = 2**32 - 1
@@ -1185,3 +1194,42 @@ def encode_diagnostic_array(stamp_ns: int, statuses: Sequence[Status]) -> bytes:
 def diagnostic_values(status: DiagnosticStatus) -> dict[str, str]:
     """KeyValue list -> dict (for tests and tools)."""
     return {kv.key: kv.value for kv in status.values}
+
+
+# ---- model updates (issue 11: adaptation) -------------------------------------------------
+def model_update_message(update: ModelUpdate) -> Float64MultiArray:
+    """``/<joint>/model_update``: one core ``adaptation.ModelUpdate`` as a Float64MultiArray
+    whose single layout dimension's label names the schema, the joint and every field (so
+    ``ros2 topic echo`` and a bag say what each number is)."""
+    n = len(MODEL_UPDATE_FIELDS)
+    msg = Float64MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=model_update_label(update.joint), size=n,
+                                          stride=n)]
+    msg.data = [update.window_start_ns * 1e-9, update.window_end_ns * 1e-9,
+                *update.model.as_array().tolist(), *np.asarray(update.model_std).tolist(),
+                *np.asarray(update.phi).tolist(), *np.asarray(update.phi_std).tolist(),
+                update.residual_rms_Nm, update.condition_number]
+    return msg
+
+
+def read_model_update(msg: Float64MultiArray, joint: str) -> ModelUpdate:
+    """The ModelUpdate in ``msg`` for ``joint``; MessageError naming what is wrong (another
+    schema or joint, the wrong number of values, a non-finite value)."""
+    from gpcleg_ros.core.adaptation import ModelUpdate
+    from gpcleg_ros.core.gpc import SisoModel
+
+    want = model_update_label(joint)
+    dims = list(msg.layout.dim)
+    if len(dims) != 1 or dims[0].label != want:
+        got = dims[0].label[:60] if dims else "no layout"
+        raise MessageError(f"model_update: layout label {got!r} is not this joint's schema "
+                           f"({want[:40]!r}...)")
+    d = np.asarray(msg.data, dtype=float)
+    if d.size != len(MODEL_UPDATE_FIELDS):
+        raise MessageError(f"model_update: {d.size} values, expected {len(MODEL_UPDATE_FIELDS)}")
+    bad = [MODEL_UPDATE_FIELDS[i] for i in np.flatnonzero(~np.isfinite(d))]
+    if bad:
+        raise MessageError(f"model_update: non-finite {', '.join(bad)}")
+    return ModelUpdate(joint, SisoModel(float(d[2]), float(d[3]), float(d[4])), d[5:8].copy(),
+                       d[8:17].copy(), d[17:26].copy(), seconds_to_ns(float(d[0])),
+                       seconds_to_ns(float(d[1])), float(d[26]), float(d[27]))

@@ -9,15 +9,18 @@
 4. the offline analysis of the bags (the same code as the ``analyze`` executable);
 5. a Markdown report with PNG figures and ``summary.json``.
 
-``ros2 run gpcleg_ros experiment [--output DIR] [--config paper_100hz|tuned_100hz|fast_1khz|FILE]
-[--model FILE]``. ``--model`` skips step 1 and runs the controllers on a model file the
-identifier wrote (identification is deterministic in lockstep: a model identified once for
-the same plant parameters gives the same numbers, bit for bit, as identifying again; the
-population study, :mod:`gpcleg_ros.study`, identifies once per patient and config this way).
+``ros2 run gpcleg_ros experiment [--output DIR] [--config tuned_100hz|paper_100hz|fast_1khz|FILE]
+[--model FILE] [--scenario adaptation]``. The default config is ``tuned_100hz`` (this
+project's 100 Hz design); ``paper_100hz`` is the paper's design, reproduced. ``--model``
+skips step 1 and runs the controllers on a model file the identifier wrote (identification
+is deterministic in lockstep: a model identified once for the same plant parameters gives
+the same numbers, bit for bit, as identifying again; the population study,
+:mod:`gpcleg_ros.study`, identifies once per patient and config this way).
 :func:`run_case` is the steps as a function, the one code path of ``experiment`` and ``study``.
 By default the run is invisible to other ROS processes (ROS_AUTOMATIC_DISCOVERY_RANGE=OFF):
 lockstep must not take commands it did not make. ``--discoverable`` lifts that, e.g. to watch
-with ``ros2 topic echo``.
+with ``ros2 topic echo``. ``--scenario adaptation`` runs issue 11's adaptation scenario
+instead (:mod:`gpcleg_ros.adaptation_scenario`).
 """
 
 from __future__ import annotations
@@ -41,6 +44,10 @@ if TYPE_CHECKING:
     from gpcleg_ros.core.leg import LegParams
 
 CONFIGS = ("paper_100hz", "tuned_100hz", "fast_1khz")
+#: What ``experiment`` runs without ``--config``: this project's 100 Hz design (issue 11's
+#: target for the default run: at most 0.5 deg on both joints with no more torque noise than
+#: the paper's design); ``--config paper_100hz`` reproduces the paper.
+DEFAULT_CONFIG = "tuned_100hz"
 RUN_TOPICS = ["/joint_states", "/motor_states", "/gait_reference", "/hip/command", "/knee/command",
               "/diagnostics"]
 
@@ -464,10 +471,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="experiment", description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, default=None,
                         help="output directory (default: bags/experiment_<config> in the current directory)")
-    parser.add_argument("--config", default="paper_100hz",
-                        help=f"one of {CONFIGS} or a parameters YAML (default paper_100hz)")
-    parser.add_argument("--strides", type=float, default=10.0,
-                        help="strides per run, > 1: the metrics start after the first (default 10)")
+    parser.add_argument("--config", default=None,
+                        help=f"one of {CONFIGS} or a parameters YAML (default {DEFAULT_CONFIG}; "
+                             "fast_1khz with --scenario adaptation)")
+    parser.add_argument("--strides", type=float, default=None,
+                        help="strides per run, > 1: the metrics start after the first (default "
+                             "10; 12 with --scenario adaptation, the load change halfway)")
+    parser.add_argument("--scenario", choices=("adaptation",), default=None,
+                        help="adaptation: issue 11's adaptation scenario instead of the paper's "
+                             "comparison (gpcleg_ros.adaptation_scenario)")
     parser.add_argument("--model", type=Path, default=None, metavar="FILE",
                         help="skip the identification and run the controllers on this model "
                              "file (the identifier's output, identified_model.yaml)")
@@ -498,6 +510,10 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
     step and output directory."""
     if not args.discoverable:
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "OFF"
+    if args.scenario == "adaptation":
+        return _adaptation(args, argv, signals, where)
+    args.config = args.config or DEFAULT_CONFIG
+    args.strides = 10.0 if args.strides is None else args.strides
 
     from gpcleg_ros.core.model_io import ModelFileError, read_model_file
 
@@ -537,6 +553,67 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
         return 4
     print(f"report: {case.report}\nsummary: {out / 'summary.json'}", flush=True)
     print(json.dumps({k: v["rmse_deg"] for k, v in case.summary["runs"].items()}), flush=True)
+    return 0
+
+
+def _adaptation(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
+                where: dict[str, Any]) -> int:
+    """``--scenario adaptation``: gpcleg_ros.adaptation_scenario into ``--output`` (default
+    bags/adaptation_<config>)."""
+    from dataclasses import replace
+
+    from gpcleg_ros.adaptation_scenario import KINDS, Scenario, run_scenario
+
+    if args.model is not None:
+        print("error: --model does not apply to --scenario adaptation (it identifies its three "
+              "legs itself)", file=sys.stderr)
+        return 2
+    s = Scenario()
+    if args.config is not None:
+        s = replace(s, config=args.config)
+    if args.strides is not None:
+        n = int(args.strides)
+        if n != args.strides:
+            print(f"error: --strides {args.strides:g}: whole strides with --scenario adaptation",
+                  file=sys.stderr)
+            return 2
+        s = replace(s, strides=n, change_stride=n // 2 + 1)
+    try:
+        s.check()
+        resolve_config(s.config)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = (args.output or Path("bags") / f"adaptation_{Path(s.config).stem}").resolve()
+    earlier = [p for p in [out / f"{k}_bag" for k in KINDS] + [out / "adaptation_summary.json"]
+               if p.exists()]
+    if earlier and not args.overwrite:
+        print(f"error: {out} holds an earlier run ({', '.join(p.name for p in earlier)}): "
+              "pass --overwrite to replace it, or choose another --output", file=sys.stderr)
+        return 2
+    for p in earlier:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    where["out"] = out
+    command = "experiment " + " ".join(shlex.quote(a) for a in (argv if argv is not None
+                                                                else sys.argv[1:]))
+    try:
+        if signals is not None:
+            with signals.deferred():
+                summary = run_scenario(out, s, command)
+            if signals.stop.done():
+                raise KeyboardInterrupt
+        else:
+            summary = run_scenario(out, s, command)
+    except IdentificationRefused as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 4
+    t = summary["targets"]
+    print(f"report: {out / 'adaptation_report.md'}\nsummary: {out / 'adaptation_summary.json'}")
+    print(json.dumps({"strides_to_target_from_start": t["strides_to_target_from_start"],
+                      "strides_to_target_after_change": t["strides_to_target_after_change"],
+                      "max_swap_step_Nm": t["max_swap_step_Nm"],
+                      "command_step_p99_Nm": t["command_step_p99_Nm"]}), flush=True)
     return 0
 
 

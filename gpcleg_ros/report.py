@@ -182,6 +182,71 @@ def plot_motor(runs: Mapping[str, Any] | Sequence[RunTrace], path: str | Path, *
     return _save(fig, path)
 
 
+def plot_rmse_per_stride(series: Mapping[str, np.ndarray], path: str | Path, *,
+                         change_stride: int | None = None,
+                         targets: Mapping[str, np.ndarray] | None = None,
+                         title: str = "RMSE per stride") -> Path:
+    """Per joint, each run's RMSE of every stride (``series``: label -> (k, 2) deg), on a log
+    axis; ``change_stride``: the first stride after a load change (a vertical line);
+    ``targets``: label -> (k, 2) deg, drawn dashed (e.g. 1.2 x the re-identified RMSE)."""
+    if not series:
+        raise ReportError("series: need at least one run")
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for j, ax in enumerate(axes):
+        for label, v in series.items():
+            v = np.asarray(v, dtype=float)
+            if v.ndim != 2 or v.shape[1] != 2:
+                raise ReportError(f"series {label!r}: shape {v.shape}, expected (k, 2)")
+            ax.plot(np.arange(1, v.shape[0] + 1), v[:, j], "o-", ms=3, label=label)
+        for label, v in (targets or {}).items():
+            v = np.asarray(v, dtype=float)
+            ax.step(np.arange(1, v.shape[0] + 1), v[:, j], "k--", where="mid", lw=1,
+                    label=label)
+        if change_stride is not None:
+            ax.axvline(change_stride - 0.5, color="grey", lw=1)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{JOINTS[j]} RMSE (deg)")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("stride")
+    return _save(fig, path)
+
+
+def plot_model_history(updates: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                       swaps: Mapping[str, np.ndarray], path: str | Path, *,
+                       true_values: Mapping[str, Sequence[tuple[float, float, float]]] | None = None,
+                       change_s: float | None = None,
+                       title: str = "Model parameters over time") -> Path:
+    """Per joint, the SISO inertia a, damping b and stiffness c of every model update
+    (``updates``: joint -> (t_s (n,), abc (n, 3))) as dots and of the model in force (``swaps``:
+    joint -> (m, 4) rows [t_s, a, b, c], first row the start) as a step line; ``true_values``:
+    joint -> [(t_from_s, a, b, c), ...] the leg's own values (dashed); ``change_s``: the load
+    change."""
+    names = ("a (kg m^2)", "b (N m s/rad)", "c (N m/rad)")
+    fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
+    for j, joint in enumerate(JOINTS):
+        t_u, abc = updates.get(joint, (np.zeros(0), np.zeros((0, 3))))
+        sw = np.asarray(swaps.get(joint, np.zeros((0, 4))), dtype=float).reshape(-1, 4)
+        for i in range(3):
+            ax = axes[i, j]
+            if len(t_u):
+                ax.plot(t_u, np.asarray(abc)[:, i], ".", ms=5, label="estimates")
+            if len(sw):
+                ax.step(sw[:, 0], sw[:, 1 + i], where="post", label="in force")
+            for k, (t0, *v) in enumerate((true_values or {}).get(joint, [])):
+                ax.axhline(v[i], ls="--", lw=1, color=f"C{2 + k}", label=f"leg from {t0:g} s")
+            if change_s is not None:
+                ax.axvline(change_s, color="grey", lw=1)
+            ax.set_ylabel(f"{joint} {names[i]}", fontsize=8)
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    axes[0, 0].set_title(title, fontsize=9)
+    for ax in axes[-1]:
+        ax.set_xlabel("time (s)")
+    return _save(fig, path)
+
+
 def plot_identification_fit(t_s: np.ndarray, measured_Nm: np.ndarray, predicted_Nm: np.ndarray,
                             path: str | Path, *, title: str = "Identification fit",
                             ylabel: str = "torque (N m)",

@@ -868,6 +868,16 @@ def identify_rotor(t_s: np.ndarray, q_rad_joint: np.ndarray, effort_Nm_joint: np
                     fit.cond, int(sum(f.t_s.size for f, _ in segs)), skipped, filled)
 
 
+def physical_siso(phi: np.ndarray, rotors: tuple[tuple[float, float], tuple[float, float]]
+                  ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(a, b, c) of each joint from the stage-1 ``phi`` (9,) and the rotors' ((inertia kg m^2,
+    damping N m s/rad) of the hip, of the knee), as :func:`siso_from_physics` states them."""
+    p = np.asarray(phi, dtype=float)
+    (jh, rh), (jk, rk) = rotors
+    return ((float(p[0] + 2.0 * p[1] + jh), float(p[5] + rh), float(p[3] + p[4])),
+            (float(p[2] + jk), float(p[6] + rk), float(p[4])))
+
+
 def siso_from_physics(phi: np.ndarray, rotors: tuple[RotorFit, RotorFit],
                       phi_std: np.ndarray | None = None) -> tuple[JointModel, JointModel]:
     """The stage-2 models from stage 1 and the rotors, in closed form: each joint with the
@@ -878,11 +888,9 @@ def siso_from_physics(phi: np.ndarray, rotors: tuple[RotorFit, RotorFit],
         knee: a = phi3 + Jr_knee,          b = phi7 + rd_knee, c = phi5
 
     std: the parts' standard deviations added in quadrature (their covariances ignored)."""
-    p = np.asarray(phi, dtype=float)
     s = np.zeros(9) if phi_std is None else np.asarray(phi_std, dtype=float)
     h, k = rotors
-    abc = ((p[0] + 2.0 * p[1] + h.inertia_kgm2, p[5] + h.damping_Nms, p[3] + p[4]),
-           (p[2] + k.inertia_kgm2, p[6] + k.damping_Nms, p[4]))
+    abc = physical_siso(phi, ((h.inertia_kgm2, h.damping_Nms), (k.inertia_kgm2, k.damping_Nms)))
     std = (np.sqrt([s[0] ** 2 + 4.0 * s[1] ** 2 + h.std[0] ** 2, s[5] ** 2 + h.std[1] ** 2,
                     s[3] ** 2 + s[4] ** 2]),
            np.sqrt([s[2] ** 2 + k.std[0] ** 2, s[6] ** 2 + k.std[1] ** 2, s[4] ** 2]))

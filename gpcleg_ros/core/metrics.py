@@ -131,3 +131,32 @@ def electrical_energy_J(
 def as_dict(metrics: dict[str, object]) -> dict[str, dict[str, float]]:
     """Dataclass metrics to plain dicts (for JSON)."""
     return {k: asdict(v) if hasattr(v, "__dataclass_fields__") else v for k, v in metrics.items()}  # type: ignore[arg-type]
+
+
+def rmse_per_stride(t_s: np.ndarray, q_rad: np.ndarray, q_ref_rad: np.ndarray,
+                    stride_s: float, t0_s: float = 0.0) -> np.ndarray:
+    """RMSE of each whole stride, deg, shape (k, 2): stride i is the samples with
+    ``t0 + i stride_s <= t < t0 + (i + 1) stride_s``; a stride with no sample is NaN, and the
+    last, incomplete stride is left out."""
+    t = _check(t_s, q_rad, q_ref_rad)
+    if not (np.isfinite(stride_s) and stride_s > 0):
+        raise ValueError(f"stride_s = {stride_s!r}: must be a finite number > 0")
+    k = int(np.floor((t[-1] - t0_s) / stride_s + 1e-9)) if t.size else 0
+    e2 = np.degrees(np.asarray(q_rad, dtype=float) - np.asarray(q_ref_rad, dtype=float)) ** 2
+    out = np.full((max(k, 0), 2), np.nan)
+    idx = np.floor((t - t0_s) / stride_s + 1e-9).astype(np.int64)
+    for i in range(out.shape[0]):
+        m = idx == i
+        if m.any():
+            out[i] = np.sqrt(e2[m].mean(axis=0))
+    return out
+
+
+def strides_to_reach(per_stride: np.ndarray, target: np.ndarray, start: int = 0) -> int | None:
+    """The first stride (counted from 1 at ``start``) from which every stride of ``per_stride``
+    (k, 2) up to its end is at or below ``target`` (2,) on both joints; None if none."""
+    ok = np.all(per_stride[start:] <= np.asarray(target, dtype=float), axis=1)
+    for i in range(ok.size):
+        if ok[i:].all():
+            return i + 1
+    return None

@@ -60,6 +60,11 @@ def command_topic(joint: str) -> str:
     return f"/{joint}/command"
 
 
+def model_update_topic(joint: str) -> str:
+    """The per-joint model updates of the adaptation, ``/<joint>/model_update``."""
+    return f"/{joint}/model_update"
+
+
 def _qos(depth: int, durability: DurabilityPolicy = DurabilityPolicy.VOLATILE) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                       reliability=ReliabilityPolicy.RELIABLE, durability=durability)
@@ -71,6 +76,7 @@ COMMAND_QOS = _qos(10)
 CLOCK_QOS = _qos(10)
 REFERENCE_QOS = _qos(1, DurabilityPolicy.TRANSIENT_LOCAL)
 DIAGNOSTICS_QOS = _qos(10)
+MODEL_UPDATE_QOS = _qos(10)
 
 EXECUTORS = ("events", "single", "multi")
 
@@ -172,8 +178,9 @@ def package_parameter_names() -> frozenset[str]:
     from gpcleg_ros.nodes.gpc_controller import gpc_specs
     from gpcleg_ros.nodes.identifier_params import identifier_specs
     from gpcleg_ros.nodes.leg_plant_params import leg_plant_specs
+    from gpcleg_ros.nodes.model_adapter_params import adapter_specs
     from gpcleg_ros.nodes.pid_controller import pid_specs
-    specs = leg_plant_specs() + gait_reference_specs() + identifier_specs()
+    specs = leg_plant_specs() + gait_reference_specs() + identifier_specs() + adapter_specs()
     for j in JOINTS:
         specs += [joint_spec(j)] + controller_common_specs(j) + gpc_specs(j) + pid_specs(j)
     return frozenset({s.name for s in specs} | set(BAG_RECORDER_PARAMETERS) | RCLPY_PARAMETERS)

@@ -8,7 +8,7 @@ Messages still go through the middleware, but without leaving the process.
              [--threads N] [--rt-priority P] --ros-args --params-file config/paper_100hz.yaml
 
 Node names: leg_plant, gait_reference, gpc_hip, gpc_knee, pid_hip, pid_knee, and (when their
-modules are installed) identifier, bag_recorder. ``gpc_<joint>`` / ``pid_<joint>`` set the
+modules are installed) identifier, model_adapter, bag_recorder. ``gpc_<joint>`` / ``pid_<joint>`` set the
 ``joint`` parameter from the name. The executor defaults to EventsExecutor (several times
 faster than SingleThreadedExecutor in rclpy). ``multi`` (rclpy's MultiThreadedExecutor) works
 but is slow and erratic for this ping-pong graph in Jazzy (a 1 s lockstep run took 0.3 to 17 s
@@ -51,6 +51,8 @@ NODE_FACTORIES: dict[str, Callable[[], Node]] = {
     "pid_knee": _lazy("gpcleg_ros.nodes.pid_controller", "PidControllerNode", "pid_knee",
                       joint="knee"),
     "identifier": _lazy("gpcleg_ros.nodes.identifier", "IdentifierNode", "identifier"),
+    "model_adapter": _lazy("gpcleg_ros.nodes.model_adapter", "ModelAdapterNode",
+                           "model_adapter"),
     "bag_recorder": _lazy("gpcleg_ros.nodes.bag_recorder", "BagRecorderNode", "bag_recorder"),
 }
 

@@ -57,6 +57,10 @@ class DesignJob:
     values: dict[str, Any]          # the parameter values it is built from
     previous: dict[str, Any]        # the values in force before (to revert to on failure)
     changed: frozenset[str]
+    #: Set for a design that is not a parameter change (adaptation): called with the built
+    #: controller, or with the exception, instead of the parameters' swap or revert.
+    on_built: Callable[[Any], None] | None = None
+    on_failed: Callable[[BaseException], None] | None = None
 
 
 class DesignWorker:
@@ -71,12 +75,15 @@ class DesignWorker:
         return self.job is not None
 
     def submit(self, build: Callable[[dict[str, Any]], Any], values: dict[str, Any],
-               previous: dict[str, Any], changed: frozenset[str]) -> None:
+               previous: dict[str, Any], changed: frozenset[str],
+               on_built: Callable[[Any], None] | None = None,
+               on_failed: Callable[[BaseException], None] | None = None) -> None:
         """Start ``build(values)`` in the worker thread."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="design")
         _design_started()
-        self.job = DesignJob(self._pool.submit(build, values), values, previous, changed)
+        self.job = DesignJob(self._pool.submit(build, values), values, previous, changed,
+                             on_built, on_failed)
 
     def poll(self) -> DesignJob | None:
         """The finished job (once), else None."""

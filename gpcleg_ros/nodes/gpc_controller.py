@@ -24,9 +24,11 @@ from typing import Any
 import numpy as np
 from rclpy.parameter import Parameter
 
-from gpcleg_ros.core.gpc import PAPER_GPC, GpcIController, GpcParams, SisoModel, \
+from gpcleg_ros.core.gpc import PAPER_GPC, GpcIController, GpcParams, JointController, SisoModel, \
     check_closed_loop_stable, feedforward_command
 from gpcleg_ros.nodes import common
+from gpcleg_ros.nodes.adaptation_input import ADAPTATION_PARAMETERS, AdaptationInput, \
+    adaptation_specs
 from gpcleg_ros.nodes.joint_controller import JointControllerNode
 from gpcleg_ros.parameters import ParameterError, Spec, float_list, floating, integer
 
@@ -62,18 +64,30 @@ def gpc_specs(joint: str) -> list[Spec]:
         Spec("feedforward_phi", [], "stage-1 lumped parameters (9, Eq. 7 order) for the "
              "reference feedforward; empty = no feedforward",
              float_list(length=(0, 9))),
-    ]
+    ] + adaptation_specs()
 
 
 class GpcControllerNode(JointControllerNode):
     """GPC+I joint controller node (see the module docstring)."""
 
     kind = "gpc"
+    rule_parameters = ADAPTATION_PARAMETERS
 
     def __init__(self, node_name: str = "gpc_controller", *, joint: str | None = None,
                  parameter_overrides: Sequence[Parameter] | None = None, **kwargs: Any) -> None:
+        self.adaptation: AdaptationInput | None = None
         super().__init__(node_name, joint=joint, parameter_overrides=parameter_overrides,
                          **kwargs)
+        self.adaptation = AdaptationInput(self, self.parameter_values)
+
+    def input_rules_changed(self, values: dict[str, Any]) -> None:
+        if self.adaptation is not None:
+            self.adaptation.set_rules(values)
+
+    def destroy_node(self) -> None:
+        if self.adaptation is not None:
+            self.adaptation.pin.close()
+        super().destroy_node()
 
     def controller_specs(self, joint: str) -> list[Spec]:
         return gpc_specs(joint)
@@ -123,8 +137,8 @@ class GpcControllerNode(JointControllerNode):
     def preview_of(self, values: dict[str, Any]) -> int:
         return int(values["n2"])
 
-    def feedforward(self, w_both: np.ndarray) -> float:
-        ctl = self.controller
+    def feedforward(self, w_both: np.ndarray, ctl: JointController | None = None) -> float:
+        ctl = self.controller if ctl is None else ctl
         if ctl.ff_phi is None:
             return 0.0
         return feedforward_command(ctl.ff_phi_tuple, ctl.ff_model, self.joint_index, w_both,
@@ -137,7 +151,8 @@ class GpcControllerNode(JointControllerNode):
                 "ki": p.ki_Nm_per_rad_s, "t_filter": list(p.t_filter),
                 "model_abc": [d.model.inertia_kgm2, d.model.damping_Nms, d.model.stiffness_Nm],
                 "feedforward": self.controller.ff_phi is not None,
-                "integral_Nm": self.controller.integral}
+                "integral_Nm": self.controller.integral,
+                **(self.adaptation.values() if self.adaptation is not None else {})}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -59,6 +59,7 @@ from sensor_msgs.msg import JointState
 
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core import model_io
+from gpcleg_ros.core.adaptation import walking_record
 from gpcleg_ros.core.excitation import DEFAULT_PLAN, paper_excitation, tracking_controllers
 from gpcleg_ros.core.identification import (IdentificationError, identify_from_arrays,
                                               identify_from_walking)
@@ -226,16 +227,11 @@ class IdentifierNode(GpclegNode):
         """Walking data: a state no command answers (not heard, or not sent) had the last
         command held over its period (the plant holds it); the record starts at the first
         state both joints' commands answer."""
-        heard = np.all(np.isfinite(u), axis=1)
-        if not heard.any():
-            self._refuse(f"identification refused ({where}): no state is answered by a "
-                         "command of both joints (are the controllers running?)")
+        try:
+            t_ns, q, eff, u = walking_record(t_ns, q, eff, u)
+        except IdentificationError as exc:
+            self._refuse(f"identification refused ({where}): {exc}")
             return
-        first = int(np.argmax(heard))
-        t_ns, q, eff, u = t_ns[first:], q[first:], eff[first:], u[first:].copy()
-        for j in range(2):
-            last = np.maximum.accumulate(np.where(np.isfinite(u[:, j]), np.arange(len(u)), 0))
-            u[:, j] = u[last, j]
         self.record = (t_ns, q, eff, u)
         self._identify((t_ns - t_ns[0]) * 1e-9, q, eff, u,
                        f"{len(t_ns)} samples {where}", walking=True)

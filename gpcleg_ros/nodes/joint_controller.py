@@ -61,7 +61,7 @@ from trajectory_msgs.msg import JointTrajectory
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.actuator import DriveMode, torque_to_voltage, voltage_mode_torque_limits
 from gpcleg_ros.core.gait import HermiteSpline
-from gpcleg_ros.core.gpc import JointController
+from gpcleg_ros.core.gpc import ControlOutput, JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.core.reference_check import ReferenceImplausible, ReferenceLimits, check_reference
 from gpcleg_ros.nodes import common
@@ -110,6 +110,8 @@ class JointControllerNode(GpclegNode):
 
     #: Used in diagnostics and logs ("gpc", "pid").
     kind = "controller"
+    #: The subclass's run-time parameters that are rules of its inputs (no redesign).
+    rule_parameters: frozenset[str] = frozenset()
 
     def __init__(self, node_name: str, *, joint: str | None = None,
                  parameter_overrides: Sequence[Parameter] | None = None, **kwargs: Any) -> None:
@@ -187,6 +189,14 @@ class JointControllerNode(GpclegNode):
         self._designer = DesignWorker()
         self._reverting = False
         self._blend: tuple[int, int, float] | None = None   # (start ns, end ns, angle rad)
+        # A controller being replaced (adaptation): its command blended into the new one's
+        # (old controller, start ns, end ns); see _retire_blend.
+        self._retiring: tuple[JointController, int, int] | None = None
+        #: The largest change a blend added to a sample-to-sample command step, N m (torque):
+        #: |(u_k - u_k-1) - (u_old,k - u_old,k-1)| over every blend (the swaps' own bump
+        #: against the retiring controller's own step).
+        self.max_swap_step_Nm = 0.0
+        self._blend_prev: tuple[float, float] | None = None   # (u out, u old) last blend sample
         self._last_torque = 0.0       # the last torque command, N m (before volts)
         self.caught_up = 0            # lost states the controller stepped through
         self._blend_ns = int(values["reinit_blend_s"] * 1e9)
@@ -234,8 +244,9 @@ class JointControllerNode(GpclegNode):
         parameter when the combination is invalid."""
         raise NotImplementedError
 
-    def feedforward(self, w_both: np.ndarray) -> float:
-        """Feedforward torque for this sample, N m (w_both: (P+1, 2) reference). Default 0."""
+    def feedforward(self, w_both: np.ndarray, ctl: JointController | None = None) -> float:
+        """Feedforward torque for this sample, N m (w_both: (P+1, 2) reference) of ``ctl``
+        (default the controller in force). Default 0."""
         return 0.0
 
     def controller_summary(self) -> dict[str, object]:
@@ -256,7 +267,7 @@ class JointControllerNode(GpclegNode):
             return   # a refused off-path design: the old controller never left
         check_torque_limits(values)
         limits = reference_limits(values, self.joint, self._motor)
-        if changed <= INPUT_PARAMETERS:
+        if changed <= INPUT_PARAMETERS | self.rule_parameters:
             # Only what the node believes of its inputs: the controller stays as it is.
             self._set_input_rules(values, limits)
             return
@@ -296,6 +307,9 @@ class JointControllerNode(GpclegNode):
             new = job.future.result()
             self._check_horizon(new.preview_samples)
         except Exception as exc:  # noqa: BLE001 - ValueError, or MemoryError from the worker
+            if job.on_failed is not None:
+                job.on_failed(exc)
+                return
             self._alarm(cv.WARN, f"run-time change refused after its design: {exc}; "
                         f"parameters {', '.join(sorted(job.changed))} set back")
             self._reverting = True
@@ -304,6 +318,9 @@ class JointControllerNode(GpclegNode):
                                      for k in sorted(job.changed)])
             finally:
                 self._reverting = False
+            return
+        if job.on_built is not None:
+            job.on_built(new)
             return
         # Input rules set while the design ran stay as they are now: only the job's own
         # changes are taken from its values.
@@ -327,6 +344,10 @@ class JointControllerNode(GpclegNode):
         self._max_points = int(values["reference.max_points"])
         self._state_pin.release_after_s = values["state_gap_s"]
         self._blend_ns = int(values["reinit_blend_s"] * 1e9)
+        self.input_rules_changed(values)
+
+    def input_rules_changed(self, values: dict[str, Any]) -> None:
+        """Hook: the subclass's rule parameters (``rule_parameters``) may have changed."""
 
     def _check_horizon(self, preview: int) -> None:
         """Refuse a controller whose preview (samples) reaches past what the reference covers
@@ -623,6 +644,8 @@ class JointControllerNode(GpclegNode):
         self._grid_offset_ns = None
         self._pending = None
         self._started = False
+        self._retiring = None
+        self._blend_prev = None
         self._alarm(cv.WARN, f"re-initialised from the measured state: {reason}")
 
     def _on_state(self, msg: bytes | JointState, gid: bytes | None = None) -> bool:
@@ -717,14 +740,17 @@ class JointControllerNode(GpclegNode):
         if self._blend is not None:
             w = self._blended(w, stamp)
         u_ff = self.feedforward(w) if self._segments else 0.0
+        limits = None
         if self.voltage_mode:
             # Saturate to the torque the drive can deliver at this speed, not only to
             # u_min/u_max: the anti-windup then holds what is applied while the voltage clips.
-            lo, hi = voltage_mode_torque_limits(self._motor, dq, self.common.u_min_Nm,
+            limits = voltage_mode_torque_limits(self._motor, dq, self.common.u_min_Nm,
                                                 self.common.u_max_Nm)
-            out = self.controller.step(y, w[:, j], u_ff, (lo, hi))
+            out = self.controller.step(y, w[:, j], u_ff, limits)
         else:
             out = self.controller.step(y, w[:, j], u_ff)
+        if self._retiring is not None:
+            out = self._retire_blend(out, y, w, stamp, limits)
         u = out.u
         saturated = out.saturated
         if out.reset_reason:
@@ -777,6 +803,8 @@ class JointControllerNode(GpclegNode):
         if gap % ts:
             return
         j, y0, hold = self.joint_index, self._last_y, self._last_torque
+        self._retiring = None   # it is not stepped through the gap: the new one takes over now
+        self._blend_prev = None
         # Only the last few: the filtered histories need that many to be consistent again,
         # and each step costs ~50-100 us in the running graph; stepping through a 40 ms stall
         # at 1 kHz in full held the answer back by milliseconds and made misses of its own.
@@ -790,6 +818,38 @@ class JointControllerNode(GpclegNode):
             u_ff = self.feedforward(w) if self._segments else 0.0
             self.controller.step_applied(y0 + (y - y0) * i / m, w[:, j], u_ff, hold)
         self.caught_up += m - max(1, m - CATCH_UP_MAX_PERIODS)
+
+    def begin_retire(self, old: JointController, stamp_ns: int, blend_ns: int) -> None:
+        """Blend from ``old`` (just replaced) to the controller in force over ``blend_ns`` from
+        the state stamped ``stamp_ns``: bumpless whatever the change of gains and feedforward."""
+        self._retiring = (old, stamp_ns, stamp_ns + blend_ns) if blend_ns > 0 else None
+        self._blend_prev = None
+
+    def _retire_blend(self, out: ControlOutput, y: float, w: np.ndarray, stamp: int,
+                      limits: tuple[float, float] | None) -> ControlOutput:
+        """``out`` (the new controller's) blended with the retiring controller's command for
+        the same sample (quintic smoothstep from the old to the new over the blend). Both run
+        every sample of the blend, each on its own memory; then the old one is dropped."""
+        old, start, end = self._retiring  # type: ignore[misc]
+        if stamp >= end:
+            # The last blended sample was the new controller's command to O(1/n^3) of the
+            # smoothstep: the hand-over adds nothing.
+            self._retiring = None
+            self._blend_prev = None
+            return out
+        o = old.step(y, w[:, self.joint_index], self.feedforward(w, old), limits)
+        x = min(max((stamp - start) / max(end - start, 1), 0.0), 1.0)
+        sm = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        u = o.u + sm * (out.u - o.u)
+        # The swap's own bump: what the blend adds to this step beyond the step the old
+        # controller took (what the leg would have had without the swap); the first blended
+        # sample continues from the last command sent, which the old controller made.
+        pu, po = self._blend_prev if self._blend_prev is not None else (self._last_torque,
+                                                                        self._last_torque)
+        self.max_swap_step_Nm = max(self.max_swap_step_Nm, abs((u - pu) - (o.u - po)))
+        self._blend_prev = (u, o.u)
+        return ControlOutput(u, out.saturated or o.saturated, out.u_feedback, out.u_integral,
+                             out.reset_reason)
 
     def _blended(self, w: np.ndarray, stamp: int) -> np.ndarray:
         """The window with this joint's reference blended in from the angle measured at the

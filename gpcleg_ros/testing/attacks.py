@@ -128,6 +128,7 @@ EXPECT = {
     "param:leg_plant": Expectation(("leg_plant:",), "parameter"),
     "param:gpc_hip": Expectation(("gpc_hip:",), "parameter"),
     "restart": Expectation(("gpc_hip:", "gpc_knee:"), None),
+    "model_update:knee": Expectation(("gpc_knee:",), "model_update"),
 }
 
 
@@ -687,6 +688,7 @@ class Attacker:
         self._state_pub = None
         self._cmd_pubs: dict[str, Any] = {}
         self._param_clients: dict[str, AsyncParameterClient] = {}
+        self._model_pub = None
 
     # ---- lifecycle -----------------------------------------------------------------------
     def _begin(self, name: str) -> None:
@@ -774,6 +776,37 @@ class Attacker:
             if self._ref_pub is None:
                 return
             self._ref_pub.publish(self.reference_message(kind))
+            self.sent += 1
+
+        fire()
+        self._timers.append(self.node.create_timer(1.0 / rate_hz, fire))
+
+    # ---- 13: model updates from a foreign writer (issue 11's adaptation) -----------------
+    def start_model_updates(self, joint: str = "knee", inertia_factor: float = 10.0,
+                            rate_hz: float = 10.0) -> None:
+        """Publish, at ``rate_hz``, model updates for ``joint`` on /<joint>/model_update: the
+        paper's SISO model with ``inertia_factor`` x its inertia, certain and physical (what a
+        controller with adaptation on would otherwise have to judge by its guards)."""
+        from std_msgs.msg import Float64MultiArray
+
+        from gpcleg_ros.core.adaptation import ModelUpdate
+        from gpcleg_ros.core.gpc import PAPER_GPC, SisoModel
+        from gpcleg_ros.core.leg import LegParams
+
+        self._begin(f"model_updates:{joint}")
+        if self._model_pub is None:
+            self._model_pub = self.node.create_publisher(
+                Float64MultiArray, f"/{joint}/model_update", COMMAND_QOS)
+        m = PAPER_GPC[joint][0]
+        model = SisoModel(m.inertia_kgm2 * inertia_factor, m.damping_Nms, m.stiffness_Nm)
+        phi = LegParams().phi()
+        stamp = self.current_stamp_ns()
+        msg = cv.model_update_message(ModelUpdate(joint, model, 1e-3 * model.as_array(), phi,
+                                                  1e-3 * phi, stamp - 3_300_000_000, stamp,
+                                                  0.1, 1e4))
+
+        def fire() -> None:
+            self._model_pub.publish(msg)
             self.sent += 1
 
         fire()

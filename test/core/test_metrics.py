@@ -43,3 +43,30 @@ def test_command_metrics_and_noise() -> None:
 def test_shape_errors() -> None:
     with pytest.raises(ValueError, match="shape"):
         tracking_metrics(np.arange(3.0), np.zeros((3, 3)), np.zeros((3, 2)))
+
+
+def test_rmse_per_stride_against_sines_of_growing_amplitude() -> None:
+    from gpcleg_ros.core.metrics import rmse_per_stride
+
+    stride = 1.1
+    t = np.arange(0.0, 3.5, 1e-4)            # 3 whole strides and part of a fourth
+    k = np.floor(t / stride)
+    amp = np.radians(1.0 + k)                 # stride i: amplitude (i + 1) deg
+    e = np.column_stack([amp * np.sin(2 * np.pi * 10 * t), 2 * amp * np.cos(2 * np.pi * 10 * t)])
+    per = rmse_per_stride(t, e, np.zeros_like(e), stride)
+    assert per.shape == (3, 2)                # the incomplete stride is left out
+    for i in range(3):
+        assert per[i, 0] == pytest.approx((i + 1) / np.sqrt(2), rel=1e-3)
+        assert per[i, 1] == pytest.approx(2 * (i + 1) / np.sqrt(2), rel=1e-3)
+    with pytest.raises(ValueError, match="stride_s"):
+        rmse_per_stride(t, e, e, 0.0)
+
+
+def test_strides_to_reach_counts_until_every_later_stride_is_below() -> None:
+    from gpcleg_ros.core.metrics import strides_to_reach
+
+    per = np.array([[5, 5], [3, 1], [1, 1], [2, 1], [1, 1], [1, 0.5]], dtype=float)
+    assert strides_to_reach(per, np.array([1.5, 1.5])) == 5     # stride 4 is above again
+    assert strides_to_reach(per, np.array([2.5, 1.5])) == 3
+    assert strides_to_reach(per, np.array([0.1, 0.1])) is None
+    assert strides_to_reach(per, np.array([1.5, 1.5]), start=4) == 1

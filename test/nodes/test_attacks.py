@@ -77,9 +77,12 @@ class Drill:
         self.plant = graph.add(self.make_plant())
         self.ref = graph.add(GaitReferenceNode(context=ctx, parameter_overrides=overrides(
             "gait_reference", diagnostics_period_s=DIAG_PERIOD_S)))
+        # Adaptation on (no adapter runs): attack 13 meets a controller that would take an
+        # update.
         self.ctls = {j: graph.add(GpcControllerNode(
             f"gpc_{j}", context=ctx, parameter_overrides=overrides(
-                f"gpc_{j}", diagnostics_period_s=DIAG_PERIOD_S))) for j in JOINTS}
+                f"gpc_{j}", diagnostics_period_s=DIAG_PERIOD_S,
+                **{"adaptation.enabled": True}))) for j in JOINTS}
         self.attacker = at.Attacker(ctx, rate_hz=100.0)
         graph.add(self.attacker.node)
         self.obs = self.attacker.observer
@@ -183,6 +186,20 @@ def test_future_stamped_state_does_not_stop_the_controllers(drill) -> None:
     drill.spin_for(ATTACK_S)
     drill.attacker.stop()
     drill.check(t0, time.monotonic(), at.EXPECT["state"])
+
+
+# ---- 13: model updates from a foreign writer (issue 11) ------------------------------------
+def test_model_updates_from_a_foreign_writer_are_refused_and_reported(drill) -> None:
+    knee = drill.ctls["knee"]
+    before = knee.controller
+    t0 = drill.start()
+    drill.attacker.start_model_updates("knee", 10.0)
+    drill.spin_for(ATTACK_S)
+    drill.attacker.stop()
+    drill.check(t0, time.monotonic(), at.EXPECT["model_update:knee"])
+    assert knee.adaptation.swaps == 0 and knee.controller is before
+    assert drill.attacker.sent > 10
+    assert knee.adaptation.pin.stats.refused.get("gpcleg_attacker", 0) >= drill.attacker.sent - 2
 
 
 # ---- 5: a second writer on /hip/command ----------------------------------------------------
