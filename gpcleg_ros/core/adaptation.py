@@ -10,7 +10,8 @@ fit refuse, so nothing is published rather than a wrong value.
 
 A controller takes an update only when :func:`judge_update` passes it: physical values, an
 uncertainty small enough, a change from the model in force that the data support (larger
-than ``min_change_sigma`` times its uncertainty and than ``min_change_rel``), and not sooner
+than ``min_change_sigma`` times its uncertainty and than ``min_change_rel``; judged on the
+inertia, the stiffness and phi1 - phi5), and not sooner
 than ``min_interval_s`` after the last swap. The designed loop's stability is the
 controller's own design check. Pure: numpy only; time is passed in (stamps, ns). The identification core (and its scipy.signal,
 ~1.5 s to import) is imported only by the functions that fit, so a controller that only judges
@@ -33,6 +34,8 @@ MODEL_NAMES = ("a", "b", "c")
 #: the friction coefficients phi6 - phi9 may not be negative.
 _POSITIVE_PHI = (0, 1, 2, 3, 4)
 _NONNEGATIVE_PHI = (5, 6, 7, 8)
+#: Indices into [a, b, c, phi1 .. phi9] of the values the swap guards judge: a, c, phi1 - phi5.
+_JUDGED = (0, 2, 3, 4, 5, 6, 7)
 
 
 @dataclass(frozen=True)
@@ -122,14 +125,19 @@ def judge_update(update: ModelUpdate, model: SisoModel, phi: np.ndarray | None,
                           else np.asarray(phi, dtype=float)])
     # The ratio bound: a, c and phi1 - phi5, where the value in force is not zero.
     bounded = np.zeros(new.size, dtype=bool)
-    bounded[[0, 2, 3, 4, 5, 6, 7]] = True
+    bounded[list(_JUDGED)] = True
     for k in np.flatnonzero(bounded & np.isfinite(old) & (old != 0.0)):
         r = new[k] / old[k]
         if not (1.0 / rules.max_change_ratio <= r <= rules.max_change_ratio):
             return (f"implausible change: {names[k]} {old[k]:.4g} -> {new[k]:.4g} (x{r:.3g}; "
                     f"max_change_ratio {rules.max_change_ratio:g})")
-    # With no feedforward in force, only the SISO model is compared (phi would be new anyway).
-    cmp = np.isfinite(old)
+    # A swap needs a supported change of what the walking determines best and the loop
+    # depends on most: the inertia a, the stiffness c and phi1 - phi5 (inertial and gravity
+    # terms). The damping and friction estimates scatter by 5 - 10 % between windows on the
+    # wall clock with their uncertainties underestimated (measured live at 1 kHz: 8 swaps in
+    # 40 s, driven by b); they are taken along whenever a swap happens. With no feedforward in
+    # force only a and c are compared (phi would be new anyway).
+    cmp = np.isfinite(old) & bounded
     change = np.abs(new - np.where(cmp, old, new))
     supported = cmp & (change > rules.min_change_sigma * std) & \
         (change > rules.min_change_rel * np.abs(np.where(cmp, old, 1.0)))

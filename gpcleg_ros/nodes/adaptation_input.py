@@ -27,6 +27,8 @@ logs it and reports on /diagnostics at once. A refused update changes nothing an
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 from rclpy.parameter import Parameter
@@ -92,6 +94,9 @@ class AdaptationInput:
         #: Every swap: (stamp ns, a, b, c, lambda).
         self.history: list[tuple[int, float, float, float, float]] = []
         self._pending: ModelUpdate | None = None   # realtime: its design is being built
+        self._announce = common.StagedJob()        # after a swap: parameters, log, report
+        self.adopt_ms = 0.0       # time the last swap took on the control path
+        self.max_adopt_ms = 0.0
         self.pin = PinnedInput(
             node, Float64MultiArray, self.topic, common.MODEL_UPDATE_QOS, self._on_pinned,
             allowed=tuple(values["adaptation.writers"]), on_foreign=self._on_foreign,
@@ -140,8 +145,8 @@ class AdaptationInput:
         if not self.enabled:
             self.ignored += 1
             return True
-        if self._pending is not None or node._designer.busy:
-            self._refuse("a design is being built off the control path")
+        if self._pending is not None or node._designer.busy or self._announce.busy:
+            self._refuse("the previous design or swap is still in progress")
             return True
         d = node.controller.design
         phi = node.controller.ff_phi
@@ -184,9 +189,20 @@ class AdaptationInput:
         self._refuse(f"the new design: {exc}")
 
     def _adopt(self, new: Any, values: dict[str, Any], update: ModelUpdate) -> None:
+        """The swap, on the control path: only what the next step needs (microseconds). What
+        follows (the parameters, the log, the report) is staged into the slack after the next
+        commands (:meth:`slack_stage`; in lockstep at once): in the running 1 kHz graph a swap
+        done in one go took 1.5 - 3 ms, and 48 ms the first time (the log's source lookup),
+        and tripped the plant's 50 ms watchdog."""
+        t0 = time.perf_counter()
         node = self._node
         old = node.controller
-        node._swap_in(new, values, frozenset({"model (adaptation)"}))
+        if node._started:
+            new.take_over(old)        # bumpless: the new design continues old's memory
+        node.controller = new
+        # No input rule depends on the model: the rest of a retune's swap (_swap_in) is not
+        # needed here.
+        node.on_controller_replaced(values)
         stamp = node._last_stamp_ns
         if stamp is not None and node._started:
             node.begin_retire(old, stamp + node._ts_ns, self.blend_ns)
@@ -195,6 +211,22 @@ class AdaptationInput:
         m = update.model
         self.history.append((self.last_swap_ns, m.inertia_kgm2, m.damping_Nms, m.stiffness_Nm,
                              float(values["lambda"])))
+        self.adopt_ms = (time.perf_counter() - t0) * 1e3
+        self.max_adopt_ms = max(self.max_adopt_ms, self.adopt_ms)
+        self._announce.start(self._announce_stages(values, update), run=False)
+        if node.lockstep:
+            self._announce.finish()
+
+    def slack_stage(self) -> bool:
+        """One stage of a swap's announcement, in a slack of the control loop; False when
+        there is none."""
+        if not self._announce.busy:
+            return False
+        self._announce.step()
+        return True
+
+    def _announce_stages(self, values: dict[str, Any], update: ModelUpdate) -> Iterator[None]:
+        node = self._node
         # The parameters tell the model in force; set without a second design (the node's
         # _reverting flag makes _apply_runtime leave the controller as it is).
         keys = ("model_inertia_kgm2", "model_damping_Nms", "model_stiffness_Nm", "lambda",
@@ -204,10 +236,13 @@ class AdaptationInput:
             node.set_parameters([Parameter(k, value=values[k]) for k in keys])
         finally:
             node._reverting = False
+        yield
+        m = update.model
         node.get_logger().info(
             f"adapted: model a={m.inertia_kgm2:.5g} b={m.damping_Nms:.4g} c={m.stiffness_Nm:.4g} "
             f"lambda={values['lambda']:.4g} (window {update.window_start_ns * 1e-9:.3f} - "
             f"{update.window_end_ns * 1e-9:.3f} s), swap {self.swaps}")
+        yield
         node.publish_diagnostics()
 
     def values(self) -> dict[str, object]:
@@ -219,6 +254,7 @@ class AdaptationInput:
             "last_model_swap_s": "" if self.last_swap_ns is None
             else f"{self.last_swap_ns * 1e-9:.3f}",
             "max_swap_step_Nm": f"{self._node.max_swap_step_Nm:.4g}",
+            "max_swap_ms": f"{self.max_adopt_ms:.2f}",
             "model_update_writer": self.pin.pinned_node,
             "foreign_model_updates_refused": self.pin.stats.refused_total}
         return out

@@ -21,11 +21,16 @@ What rclpy does on its own, and why each is changed here (issue 12, with the rea
   one, as rclpy does, each with its own result.
 
 Every node also fills numpy's small-block cache once per process at construction
-(``numpy_cache``), so its memory does not grow for minutes (issue 14).
+(``numpy_cache``), so its memory does not grow for minutes (issue 14), and limits OpenBLAS to
+one thread (``common.limit_blas_threads``): its idle threads busy-wait, and with two node
+processes (or two study workers) on two CPUs they took CPU from each other. Measured, the
+population study (252 cases, 100 Hz): 1 / 2 workers 328 / 186 s with OpenBLAS's default
+threads (1.76x), 322 / 162 s with one (1.99x), the same 1008 results to the last bit.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from rcl_interfaces.msg import SetParametersResult
@@ -54,6 +59,36 @@ class _Checked(NamedTuple):
     note: str = ""
 
 
+_BLAS_LIMITED = False
+
+
+def _single_blas_thread() -> None:
+    """OpenBLAS on one thread, once per process (see the module docstring)."""
+    global _BLAS_LIMITED
+    if not _BLAS_LIMITED:
+        import numpy.linalg  # noqa: F401  (numpy's OpenBLAS loaded, so that it is limited)
+        import scipy.linalg  # noqa: F401
+
+        from gpcleg_ros.nodes.common import limit_blas_threads
+        limit_blas_threads(1)
+        _BLAS_LIMITED = True
+
+
+def _warm_log_sources() -> None:
+    """Read the package's loaded source files into ``linecache`` now. rclpy's logger looks
+    up its caller's source line (``inspect.getframeinfo``) at every call; the first call from
+    a file reads that file, which in the running 1 kHz graph took tens of ms the first time a
+    swap logged from the control path (48 ms, a watchdog trip)."""
+    import linecache
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    for mod in list(sys.modules.values()):
+        f = getattr(mod, "__file__", None)
+        if f and f.endswith(".py") and Path(f).resolve().is_relative_to(root):
+            linecache.getlines(f)
+
+
 class GpclegNode(Node):
     """rclpy's Node with typed, batched run-time parameter sets (see the module docstring).
 
@@ -65,6 +100,8 @@ class GpclegNode(Node):
         super().__init__(node_name, start_parameter_services=False, **kwargs)
         # Memory flat from the first step on (numpy_cache.py, issue 14).
         numpy_cache.fill()
+        _single_blas_thread()
+        _warm_log_sources()
         # The compiled kernels compiled or loaded now, not in the first control step.
         jit.warm_up()
         self._parameter_trial = False

@@ -84,6 +84,9 @@ class GpcControllerNode(JointControllerNode):
         if self.adaptation is not None:
             self.adaptation.set_rules(values)
 
+    def slack_stage(self) -> bool:
+        return self.adaptation is not None and self.adaptation.slack_stage()
+
     def destroy_node(self) -> None:
         if self.adaptation is not None:
             self.adaptation.pin.close()

@@ -349,6 +349,11 @@ class JointControllerNode(GpclegNode):
     def input_rules_changed(self, values: dict[str, Any]) -> None:
         """Hook: the subclass's rule parameters (``rule_parameters``) may have changed."""
 
+    def slack_stage(self) -> bool:
+        """Hook: one stage of the subclass's own off-path work in this slack (after the
+        reference's and the table's, before the report's); False when it has none."""
+        return False
+
     def _check_horizon(self, preview: int) -> None:
         """Refuse a controller whose preview (samples) reaches past what the reference covers
         ahead of now (realtime: it would hold the reference's end for good, every step
@@ -787,9 +792,9 @@ class JointControllerNode(GpclegNode):
             self._diag_due = False
             self._report.start(self._report_stages(), run=False)
         # One piece of off-path work per slack: a stage of a waiting reference first (it is
-        # needed for tracking), then the table rows the next steps need, else a stage of the
-        # report.
-        if not self._backlog_stage() and not self._prefill_stage():
+        # needed for tracking), then the table rows the next steps need, then the subclass's
+        # (a swap's announcement), else a stage of the report.
+        if not self._backlog_stage() and not self._prefill_stage() and not self.slack_stage():
             self._report.step()
 
     def _catch_up(self, last: int, stamp: int, y: float) -> None:

@@ -9,7 +9,9 @@ on ``/hip/model_update`` and ``/knee/model_update`` (std_msgs/Float64MultiArray,
 conversions.model_update_message): the SISO model of the joint, the nine stage-1 parameters,
 their uncertainties and the window. A fit the data do not support (a parameter the walking
 does not determine, an ill-conditioned window) is refused by name: nothing is published, the
-reason goes to /diagnostics (WARN) and the log.
+reason goes to /diagnostics (WARN) and the log. Every estimate and every refusal is reported
+on /diagnostics at once (the estimate's values with their uncertainties), besides the
+periodic report.
 
 The controllers decide (nodes/adaptation_input.py): a GPC controller with
 ``adaptation.enabled`` swaps only an update that passes its guards. ``enabled`` here (run
@@ -79,6 +81,7 @@ class ModelAdapterNode(GpclegNode):
         self.last_fit_ms = 0.0
         self.bad_inputs = 0
         self.last: tuple[ModelUpdate, ModelUpdate] | None = None
+        self._last_refused = False      # the latest attempt was refused
         self._reader = cv.RawJointStateReader(JOINTS, require_effort=True, field="joint_states")
         self._pubs = [self.create_publisher(Float64MultiArray, common.model_update_topic(j),
                                             common.MODEL_UPDATE_QOS) for j in JOINTS]
@@ -163,10 +166,12 @@ class ModelAdapterNode(GpclegNode):
     def _refused(self, exc: Exception, dt_s: float) -> None:
         self.refusals += 1
         self.last_fit_ms = dt_s * 1e3
-        first = self.last_refusal == ""
         self.last_refusal = str(exc)
-        log = self.get_logger().warning if first else self.get_logger().debug
+        # Logged when estimates turn refused (every refusal is on /diagnostics)
+        log = self.get_logger().debug if self._last_refused else self.get_logger().warning
+        self._last_refused = True
         log(f"estimate refused, nothing published: {exc}")
+        self.publish_diagnostics()
 
     def _publish(self, result: tuple[ModelUpdate, ModelUpdate], dt_s: float) -> None:
         self.estimates += 1
@@ -174,7 +179,10 @@ class ModelAdapterNode(GpclegNode):
         self.last = result
         for pub, update in zip(self._pubs, result):
             pub.publish(cv.model_update_message(update))
-        if self.estimates == 1 or self.refusals:
+        turned = self.estimates == 1 or self._last_refused
+        self._last_refused = False
+        self.publish_diagnostics()   # every update on /diagnostics too, at once
+        if turned:
             self.get_logger().info(
                 f"model update {self.estimates} published (window "
                 f"{result[0].window_start_ns * 1e-9:.3f} - {result[0].window_end_ns * 1e-9:.3f} "
@@ -200,7 +208,7 @@ class ModelAdapterNode(GpclegNode):
             values.update({n: f"{v:.5g} +- {sd:.2g}" for n, v, sd in
                            zip(PHI_NAMES, h.phi, h.phi_std)})
             values["condition_number"] = f"{h.condition_number:.4g}"
-        if self.last_refusal and (self.last is None or self.refusals):
+        if self._last_refused:
             level = cv.WARN
             message = f"last estimate refused: {self.last_refusal}"
         if self.guard.active():

@@ -87,6 +87,11 @@ def test_judge_accepts_a_supported_change_and_names_every_refusal() -> None:
     for text, upd in cases.items():
         reason = judge_update(upd, MODEL, PHI, 0, None, rules)
         assert reason is not None and reason.startswith(text), (text, reason)
+    # the damping is not ratio-bounded (a walking fit's b is the viscous part alone: about half
+    # of an excitation experiment's), only physical and certain
+    halved = replace(_update(), model=SisoModel(0.15, 0.1, 1.6),
+                     model_std=0.01 * np.array([0.15, 0.1, 1.6]))
+    assert judge_update(halved, MODEL, PHI, 0, None, rules) is None
     # the rate limit, in stamp time
     reason = judge_update(_update(), MODEL, PHI, 3_000_000_000, 2_000_000_000, rules)
     assert reason is not None and reason.startswith("rate limit: 1 s since the last swap")

@@ -137,6 +137,12 @@ def test_adaptive_controllers_swap_to_the_walking_model_and_track_better(runs) -
     swaps = {st.name: cv.diagnostic_values(st).get("model_swaps")
              for m in ad["seen"]["/diagnostics"] for st in m.status if "gpc" in st.name}
     assert swaps["gpc_knee: gpc knee"] == str(len(ad["history"][1]))
+    # and every estimate of the adapter, with its values and uncertainties
+    est = [cv.diagnostic_values(st) for m in ad["seen"]["/diagnostics"] for st in m.status
+           if st.name == "model_adapter: adaptation"]
+    counts = [int(v["estimates"]) for v in est]
+    assert set(range(1, ad["estimates"] + 1)) <= set(counts)
+    assert "+-" in est[-1]["phi3_shank_inertia_kgm2"] and "knee model a b c" in est[-1]
 
 
 def _graph_100hz(graph, P, SIM, **ctl):
