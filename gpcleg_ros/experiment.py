@@ -535,16 +535,9 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
             print(f"error: --model: {exc}", file=sys.stderr)
             return 2
     out = (args.output or Path("bags") / f"experiment_{config.stem}").resolve()
-    earlier = [out / n for n in ("gpc_bag", "pid_bag", "summary.json") if (out / n).exists()]
-    if earlier and not args.overwrite:
-        print(f"error: {out} holds an earlier run ({', '.join(p.name for p in earlier)}): "
-              "pass --overwrite to replace it, or choose another --output", file=sys.stderr)
+    if not _prepare_output(out, ("gpc_bag", "pid_bag", "summary.json"), args.overwrite, where):
         return 2
-    for p in earlier:
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    where["out"] = out
-    command = "experiment " + " ".join(shlex.quote(a) for a in (argv if argv is not None else sys.argv[1:]))
+    command = _command_line(argv)
     try:
         case = run_case(config, out, args.strides, model_file, report=True, command=command,
                         signals=signals, where=where)
@@ -554,6 +547,28 @@ def _study(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
     print(f"report: {case.report}\nsummary: {out / 'summary.json'}", flush=True)
     print(json.dumps({k: v["rmse_deg"] for k, v in case.summary["runs"].items()}), flush=True)
     return 0
+
+
+def _prepare_output(out: Path, names: Sequence[str], overwrite: bool,
+                    where: dict[str, Any]) -> bool:
+    """``out`` made and cleared of an earlier run's ``names`` (only with ``overwrite``; else
+    False after saying so on stderr)."""
+    earlier = [out / n for n in names if (out / n).exists()]
+    if earlier and not overwrite:
+        print(f"error: {out} holds an earlier run ({', '.join(p.name for p in earlier)}): "
+              "pass --overwrite to replace it, or choose another --output", file=sys.stderr)
+        return False
+    for p in earlier:
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    where["out"] = out
+    return True
+
+
+def _command_line(argv: Sequence[str] | None) -> str:
+    """The command as typed, for the report."""
+    return "experiment " + " ".join(shlex.quote(a) for a in (argv if argv is not None
+                                                                else sys.argv[1:]))
 
 
 def _adaptation(args: argparse.Namespace, argv: Sequence[str] | None, signals: Any,
@@ -585,18 +600,10 @@ def _adaptation(args: argparse.Namespace, argv: Sequence[str] | None, signals: A
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = (args.output or Path("bags") / f"adaptation_{Path(s.config).stem}").resolve()
-    earlier = [p for p in [out / f"{k}_bag" for k in KINDS] + [out / "adaptation_summary.json"]
-               if p.exists()]
-    if earlier and not args.overwrite:
-        print(f"error: {out} holds an earlier run ({', '.join(p.name for p in earlier)}): "
-              "pass --overwrite to replace it, or choose another --output", file=sys.stderr)
+    if not _prepare_output(out, [f"{k}_bag" for k in KINDS] + ["adaptation_summary.json"],
+                           args.overwrite, where):
         return 2
-    for p in earlier:
-        shutil.rmtree(p) if p.is_dir() else p.unlink()
-    out.mkdir(parents=True, exist_ok=True)
-    where["out"] = out
-    command = "experiment " + " ".join(shlex.quote(a) for a in (argv if argv is not None
-                                                                else sys.argv[1:]))
+    command = _command_line(argv)
     try:
         if signals is not None:
             with signals.deferred():

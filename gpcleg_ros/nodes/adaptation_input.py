@@ -112,10 +112,15 @@ class AdaptationInput:
                                values["adaptation.max_change_ratio"])
         self.blend_ns = int(values["adaptation.blend_s"] * 1e9)
 
-    def _refuse(self, reason: str) -> None:
+    def _refuse(self, reason: str, alarm: bool = True) -> None:
+        """Count and keep the reason; ``alarm``: also WARN (log and /diagnostics). Not for the
+        refusals of normal operation (no supported change, the rate limit), which come about
+        once per estimate once the model is right and are only counted."""
         self.refused += 1
         self.last_refusal = reason
-        self._node._alarm(cv.WARN, f"model update refused: {reason}; the model in force stays")
+        if alarm:
+            self._node._alarm(cv.WARN, f"model update refused: {reason}; the model in force "
+                              "stays")
 
     def _on_foreign(self, name: str, count: int) -> None:
         pinned = (f"pinned to {self.pin.pinned_node!r}" if self.pin.pinned_node else
@@ -153,7 +158,7 @@ class AdaptationInput:
         stamp = node._last_stamp_ns if node._last_stamp_ns is not None else update.window_end_ns
         reason = judge_update(update, d.model, phi, stamp, self.last_swap_ns, self.rules)
         if reason is not None:
-            self._refuse(reason)
+            self._refuse(reason, alarm=not reason.startswith(("no change", "rate limit")))
             return True
         values = node.parameter_values
         a_old = float(values["model_inertia_kgm2"])
