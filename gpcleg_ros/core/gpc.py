@@ -254,7 +254,7 @@ class GpcDesign:
         rows = params.n2 - params.n1 + 1
         f_list, g_list = [], []
         # E_j is the first j terms of the series T / A~, whatever j: computed once (the same
-        # numbers, bit for bit, as dividing again for every j; the design 13 -> 7 ms at N2 =
+        # numbers, bit for bit, as dividing again for every j; the design 13 -> 8 ms at N2 =
         # 100, which matters for a design built beside a running 1 kHz loop, adaptation).
         e_all = _series_divide(t_poly, a_tilde, params.n2)
         for j in range(params.n1, params.n2 + 1):

@@ -77,8 +77,9 @@ def _single_blas_thread() -> None:
 def _warm_log_sources() -> None:
     """Read the package's loaded source files into ``linecache`` now. rclpy's logger looks
     up its caller's source line (``inspect.getframeinfo``) at every call; the first call from
-    a file reads that file, which in the running 1 kHz graph took tens of ms the first time a
-    swap logged from the control path (48 ms, a watchdog trip)."""
+    a file reads that file. The first model swap in the running 1 kHz graph took 48 ms on the
+    control path (a watchdog trip), two first log lines from their files included; the
+    swap's log now goes to the slack, and no first read is left for a control step."""
     import linecache
     import sys
 
