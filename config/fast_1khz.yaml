@@ -145,7 +145,11 @@ identifier:
     bag_path: ""
     push_to: [""]                  # e.g. [gpc_hip, gpc_knee] to update running controllers
     regularization: 0.0
-    cutoff_hz: 0.0                 # 0 = the core default (8 Hz)
+    # 12 Hz at 1 kHz, not the core default 8 Hz: the friction's reversals, spread by the
+    # zero-phase low-pass, then fit within the 50 ms reversal guard. Measured (core, the 47 s
+    # plan, the five patient presets; bench/RESULTS.md session 8): worst phi error noise-free
+    # 2.26 -> 0.91 %, with sensor noise 2.30 -> 1.59 %. At 100 Hz 12 Hz is no better (8 Hz stays).
+    cutoff_hz: 12.0
     shutdown_when_done: true
 
 bag_recorder:
