@@ -209,9 +209,11 @@ def rescaled_lambda(config: Path, model_file: Path, joint: str) -> dict[str, flo
     cfg = node_parameters(config, f"gpc_{joint}")
     if "lambda" not in cfg or "model_inertia_kgm2" not in cfg:
         return {}
+    from gpcleg_ros.core.adaptation import rescale_lambda
+
     models, _ = read_model_file(model_file)
-    ratio = float(cfg["model_inertia_kgm2"]) / models[joint].inertia_kgm2
-    return {"lambda": float(cfg["lambda"]) * ratio * ratio}
+    return {"lambda": rescale_lambda(float(cfg["lambda"]), float(cfg["model_inertia_kgm2"]),
+                                     models[joint].inertia_kgm2)}
 
 
 def control_phase(kind: str, config: Path, model_file: Path, out: Path, duration_s: float) -> Path:

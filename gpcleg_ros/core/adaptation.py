@@ -87,7 +87,8 @@ def rescale_lambda(lambda_: float, a_old_kgm2: float, a_new_kgm2: float) -> floa
     """The control weight that keeps a GPC design's closed-loop speed when its model inertia
     changes from ``a_old`` to ``a_new``: ``lambda (a_old / a_new)^2`` (the cost weighs rad^2
     against (N m)^2, and k times the inertia needs k times the torque for the same motion)."""
-    return float(lambda_) * (a_old_kgm2 / a_new_kgm2) ** 2
+    ratio = a_old_kgm2 / a_new_kgm2
+    return float(lambda_) * ratio * ratio   # this association: experiment's numbers as before
 
 
 def judge_update(update: ModelUpdate, model: SisoModel, phi: np.ndarray | None,

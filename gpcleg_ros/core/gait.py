@@ -119,6 +119,13 @@ def smoothstep5(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return s, ds, dds
 
 
+def smoothstep(x: float | np.ndarray) -> float | np.ndarray:
+    """The quintic smoothstep 10x^3 - 15x^4 + 6x^5 of x in [0, 1] (no clipping, no
+    derivatives): the scalar form the nodes blend with each sample; written as they always
+    computed it, so their numbers are unchanged (:func:`smoothstep5` groups it otherwise)."""
+    return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+
+
 class GaitReference:
     """Smooth periodic hip/knee reference fitted to the Fukuchi 2018 data, model angles in rad.
 

@@ -61,6 +61,7 @@ from gpcleg_ros import conversions as cv
 from gpcleg_ros.core import model_io
 from gpcleg_ros.core.adaptation import walking_record
 from gpcleg_ros.core.excitation import DEFAULT_PLAN, paper_excitation, tracking_controllers
+from gpcleg_ros.core.gait import smoothstep
 from gpcleg_ros.core.identification import (IdentificationError, identify_from_arrays,
                                               identify_from_walking)
 from gpcleg_ros.core.leg import JOINTS, PHI_NAMES
@@ -153,7 +154,7 @@ class IdentifierNode(GpclegNode):
         ref = self._plan_reference(t_s)
         if self.config.ramp_s > 0 and t_s < self.config.ramp_s:
             x = t_s / self.config.ramp_s
-            s = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)  # quintic smoothstep: C2 blend-in
+            s = smoothstep(x)  # C2 blend-in
             ref = self._q_start + s * (ref - self._q_start)
         return np.array([c.step(float(q[j]), ref[j:j + 1]).u for j, c in enumerate(self._tracking)])
 

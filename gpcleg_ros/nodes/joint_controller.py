@@ -60,7 +60,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from gpcleg_ros import conversions as cv
 from gpcleg_ros.core.actuator import DriveMode, torque_to_voltage, voltage_mode_torque_limits
-from gpcleg_ros.core.gait import HermiteSpline
+from gpcleg_ros.core.gait import HermiteSpline, smoothstep
 from gpcleg_ros.core.gpc import ControlOutput, JointController
 from gpcleg_ros.core.leg import JOINTS
 from gpcleg_ros.core.reference_check import ReferenceImplausible, ReferenceLimits, check_reference
@@ -844,7 +844,7 @@ class JointControllerNode(GpclegNode):
             return out
         o = old.step(y, w[:, self.joint_index], self.feedforward(w, old), limits)
         x = min(max((stamp - start) / max(end - start, 1), 0.0), 1.0)
-        sm = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        sm = smoothstep(x)
         u = o.u + sm * (out.u - o.u)
         # The swap's own bump: what the blend adds to this step beyond the step the old
         # controller took (what the leg would have had without the swap); the first blended
@@ -865,7 +865,7 @@ class JointControllerNode(GpclegNode):
             return w
         t = stamp + np.arange(w.shape[0], dtype=np.int64) * self._ts_ns
         x = np.clip((t - start) / max(end - start, 1), 0.0, 1.0)
-        sm = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
+        sm = smoothstep(x)
         out = w.copy()
         j = self.joint_index
         out[:, j] = y0 + sm * (w[:, j] - y0)
