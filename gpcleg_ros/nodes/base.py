@@ -63,13 +63,15 @@ _BLAS_LIMITED = False
 
 
 def _single_blas_thread() -> None:
-    """OpenBLAS on one thread, once per process (see the module docstring)."""
+    """OpenBLAS on one thread, once per process (see the module docstring): the libraries
+    loaded now (numpy's, always) are limited, and ``OPENBLAS_NUM_THREADS`` (unless the user
+    set it) makes one loaded later (scipy's) start with one, without importing scipy here."""
     global _BLAS_LIMITED
     if not _BLAS_LIMITED:
-        import numpy.linalg  # noqa: F401  (numpy's OpenBLAS loaded, so that it is limited)
-        import scipy.linalg  # noqa: F401
+        import os
 
         from gpcleg_ros.nodes.common import limit_blas_threads
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         limit_blas_threads(1)
         _BLAS_LIMITED = True
 
